@@ -1,0 +1,8 @@
+//! Audio: decoding (WAV, raw PCM), resampling to 16 kHz, the Whisper log-mel front end, and the
+//! paper's acoustic tools (arousal, emotional variants).
+
+pub mod arousal;
+pub mod augment;
+pub mod mel;
+pub mod resample;
+pub mod wav;

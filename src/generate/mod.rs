@@ -1,0 +1,3 @@
+//! Generation: sampling, stopping, streaming.
+
+pub mod sampling;

@@ -1,0 +1,17 @@
+//! echovla: inference server for a user-aware driving VLA (EchoVLA on Qwen2.5-Omni).
+//!
+//! Data flows one way: request → `audio`/`vision` preprocessing and `prompt` assembly → `model`
+//! (encoders, TMRoPE, decoder) → `generate` (sampling, constraints, streaming) → `plan` (CoT parsing,
+//! trajectory tools). `weights` and `config` load checkpoints; `cli` wires it to the command line.
+
+pub mod audio;
+pub mod cli;
+pub mod config;
+pub mod dump;
+pub mod generate;
+pub mod model;
+pub mod plan;
+pub mod prompt;
+pub mod tensor_util;
+pub mod vision;
+pub mod weights;

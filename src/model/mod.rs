@@ -1,0 +1,8 @@
+//! The thinker of Qwen2.5-Omni: one file per tower, TMRoPE, the fused forward.
+
+pub mod audio_encoder;
+pub mod kv_cache;
+pub mod rope;
+pub mod text;
+pub mod thinker;
+pub mod vision_encoder;

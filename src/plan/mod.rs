@@ -1,0 +1,7 @@
+//! Plans: CoT parsing into typed trajectories, and the paper's trajectory tools (modulation,
+//! open-loop evaluation, plots).
+
+pub mod cot;
+pub mod eval;
+pub mod modulate;
+pub mod plot;

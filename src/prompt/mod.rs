@@ -1,0 +1,4 @@
+//! Prompts: tokenizer, chat template, conversations and placeholder expansion.
+
+pub mod template;
+pub mod tokenizer;

@@ -1,0 +1,1 @@
+//! Checkpoint loading: model directory resolution, safetensors shards, LoRA merging, inspection.
