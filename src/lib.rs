@@ -10,6 +10,7 @@ pub mod config;
 pub mod dump;
 pub mod generate;
 pub mod model;
+pub mod pipeline;
 pub mod plan;
 pub mod prompt;
 pub mod tensor_util;

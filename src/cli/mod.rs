@@ -1,6 +1,12 @@
 //! The `echovla` command line: one file per subcommand.
 
+mod common;
+mod generate;
+mod inspect;
+
 use clap::{Parser, Subcommand};
+
+pub use common::ModelArgs;
 
 #[derive(Debug, Parser)]
 #[command(name = "echovla", version, about = "Inference server for a user-aware driving VLA")]
@@ -10,8 +16,16 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-pub enum Command {}
+pub enum Command {
+    /// Print a checkpoint's tower dimensions, parameter counts and weight memory.
+    Inspect(inspect::InspectArgs),
+    /// Generate text from a prompt (or a multimodal conversation file).
+    Generate(generate::GenerateArgs),
+}
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::Inspect(args) => inspect::run(args),
+        Command::Generate(args) => generate::run(args),
+    }
 }

@@ -1,3 +1,192 @@
-//! Generation: sampling, stopping, streaming.
+//! Generation: the decode loop over any [`Decoder`], sampling, stopping, streaming, usage.
 
 pub mod sampling;
+pub mod stream;
+
+use std::ops::ControlFlow;
+
+use serde::Serialize;
+
+pub use sampling::{Sampler, SamplingParams};
+
+/// One decoding step: feed the chosen token, get the logits for the next one.
+pub trait Decoder {
+    type Error;
+    fn step(&mut self, token: u32) -> Result<Vec<f32>, Self::Error>;
+}
+
+/// Restricts the tokens allowed at each step (constrained decoding).
+pub trait TokenConstraint {
+    /// `None`: anything goes; otherwise a mask over the vocabulary.
+    fn allowed(&mut self, vocab_size: usize) -> Option<Vec<bool>>;
+    /// Records the chosen token.
+    fn advance(&mut self, token: u32);
+    /// Whether the constraint is satisfied and generation may stop here.
+    fn is_complete(&self) -> bool;
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct StopConfig {
+    pub max_new_tokens: usize,
+    pub eos_token_ids: Vec<u32>,
+    /// Run exactly `max_new_tokens` steps.
+    pub ignore_eos: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FinishReason {
+    /// An end-of-sequence token was produced.
+    Stop,
+    /// `max_new_tokens` reached.
+    Length,
+    /// The caller stopped it (client gone, newer command, deadline).
+    Cancelled,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+pub struct Usage {
+    pub prompt_tokens: usize,
+    pub completion_tokens: usize,
+    pub total_tokens: usize,
+}
+
+impl Usage {
+    pub fn new(prompt_tokens: usize, completion_tokens: usize) -> Self {
+        Self {
+            prompt_tokens,
+            completion_tokens,
+            total_tokens: prompt_tokens + completion_tokens,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Generated {
+    /// Generated ids, the eos token included when it ended the run.
+    pub ids: Vec<u32>,
+    pub finish_reason: FinishReason,
+}
+
+/// Runs the decode loop from the prompt's last logits. `on_token` sees each id as it is chosen and
+/// may break to cancel.
+pub fn generate<D: Decoder>(
+    first_logits: Vec<f32>,
+    decoder: &mut D,
+    prompt_ids: &[u32],
+    stop: &StopConfig,
+    sampler: &mut Sampler,
+    mut constraint: Option<&mut dyn TokenConstraint>,
+    mut on_token: impl FnMut(u32) -> ControlFlow<()>,
+) -> Result<Generated, D::Error> {
+    let mut context: Vec<u32> = prompt_ids.to_vec();
+    let mut ids = Vec::new();
+    let mut logits = first_logits;
+    let vocab = logits.len();
+    while ids.len() < stop.max_new_tokens {
+        let mask = constraint.as_mut().and_then(|c| c.allowed(vocab));
+        let token = sampler.sample(&mut logits, &context, mask.as_deref());
+        if let Some(c) = constraint.as_mut() {
+            c.advance(token);
+        }
+        ids.push(token);
+        context.push(token);
+        if on_token(token).is_break() {
+            return Ok(Generated {
+                ids,
+                finish_reason: FinishReason::Cancelled,
+            });
+        }
+        let is_eos = stop.eos_token_ids.contains(&token);
+        if is_eos && !stop.ignore_eos {
+            return Ok(Generated {
+                ids,
+                finish_reason: FinishReason::Stop,
+            });
+        }
+        if ids.len() == stop.max_new_tokens {
+            break;
+        }
+        logits = decoder.step(token)?;
+    }
+    Ok(Generated {
+        ids,
+        finish_reason: FinishReason::Length,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Logits that always favour `(last + 1) % vocab`.
+    struct Counter {
+        vocab: usize,
+        steps: usize,
+    }
+
+    impl Decoder for Counter {
+        type Error = ();
+        fn step(&mut self, token: u32) -> Result<Vec<f32>, ()> {
+            self.steps += 1;
+            let mut l = vec![0.0; self.vocab];
+            l[(token as usize + 1) % self.vocab] = 1.0;
+            Ok(l)
+        }
+    }
+
+    fn first(vocab: usize) -> Vec<f32> {
+        let mut l = vec![0.0; vocab];
+        l[0] = 1.0;
+        l
+    }
+
+    #[test]
+    fn stops_on_eos_unless_ignored() {
+        let stop = StopConfig {
+            max_new_tokens: 10,
+            eos_token_ids: vec![2],
+            ignore_eos: false,
+        };
+        let mut d = Counter { vocab: 5, steps: 0 };
+        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        assert_eq!(g.ids, vec![0, 1, 2]);
+        assert_eq!(g.finish_reason, FinishReason::Stop);
+        let stop = StopConfig {
+            ignore_eos: true,
+            ..stop
+        };
+        let mut d = Counter { vocab: 5, steps: 0 };
+        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        assert_eq!(g.ids.len(), 10);
+        assert_eq!(g.finish_reason, FinishReason::Length);
+        // No decoder step is wasted after the last token.
+        assert_eq!(d.steps, 9);
+    }
+
+    #[test]
+    fn callback_cancels() {
+        let stop = StopConfig {
+            max_new_tokens: 10,
+            eos_token_ids: vec![],
+            ignore_eos: false,
+        };
+        let mut d = Counter { vocab: 5, steps: 0 };
+        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |t| {
+            if t == 3 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        })
+        .unwrap();
+        assert_eq!(g.ids, vec![0, 1, 2, 3]);
+        assert_eq!(g.finish_reason, FinishReason::Cancelled);
+    }
+}

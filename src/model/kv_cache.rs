@@ -1,1 +1,137 @@
-//! TODO(model): kv_cache
+//! Key/value cache of the text decoder: one preallocated buffer per layer, written in place with
+//! `slice_set` and grown by doubling (never `Tensor::cat` per step, which copies the whole cache), and
+//! truncatable so that a session can roll back to a cached prompt prefix.
+
+use candle_core::{Result, Tensor};
+
+/// Sequence axis of the cached `[batch, kv_heads, seq, head_dim]` tensors.
+const SEQ_DIM: usize = 2;
+
+#[derive(Debug, Clone, Default)]
+struct LayerCache {
+    k: Option<Tensor>,
+    v: Option<Tensor>,
+}
+
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    layers: Vec<LayerCache>,
+    len: usize,
+    capacity: usize,
+    initial_capacity: usize,
+}
+
+impl KvCache {
+    pub fn new(num_layers: usize, initial_capacity: usize) -> Self {
+        Self {
+            layers: vec![LayerCache::default(); num_layers],
+            len: 0,
+            capacity: 0,
+            initial_capacity: initial_capacity.max(1),
+        }
+    }
+
+    /// Tokens cached so far.
+    pub fn seq_len(&self) -> usize {
+        self.len
+    }
+
+    /// Drops everything after the first `len` tokens.
+    pub fn truncate(&mut self, len: usize) {
+        self.len = self.len.min(len);
+    }
+
+    /// Empties the cache and frees its memory.
+    pub fn reset(&mut self) {
+        for layer in &mut self.layers {
+            *layer = LayerCache::default();
+        }
+        self.len = 0;
+        self.capacity = 0;
+    }
+
+    /// Makes room for `extra` more tokens in every layer (called once per forward, before the layers).
+    pub fn reserve(&mut self, extra: usize) {
+        let needed = self.len + extra;
+        if needed <= self.capacity {
+            return;
+        }
+        let mut capacity = self.capacity.max(self.initial_capacity);
+        while capacity < needed {
+            capacity *= 2;
+        }
+        // Buffers are reallocated lazily in `append`, where the shapes are known.
+        self.capacity = capacity;
+    }
+
+    /// Writes layer `layer`'s new keys/values at the current position and returns views of everything
+    /// cached for that layer, the new tokens included. `commit` advances the length after the last layer.
+    pub fn append(&mut self, layer: usize, k: &Tensor, v: &Tensor) -> Result<(Tensor, Tensor)> {
+        let new = k.dim(SEQ_DIM)?;
+        let start = self.len;
+        let capacity = self.capacity.max(start + new);
+        let slot = &mut self.layers[layer];
+        let k_all = write(&mut slot.k, k, start, capacity)?;
+        let v_all = write(&mut slot.v, v, start, capacity)?;
+        Ok((k_all.narrow(SEQ_DIM, 0, start + new)?, v_all.narrow(SEQ_DIM, 0, start + new)?))
+    }
+
+    /// Advances the cached length by `new` tokens (after all layers appended them).
+    pub fn commit(&mut self, new: usize) {
+        self.len += new;
+    }
+}
+
+/// Writes `src` at `start` into `buf`, (re)allocating it to `capacity` when too small.
+fn write(buf: &mut Option<Tensor>, src: &Tensor, start: usize, capacity: usize) -> Result<Tensor> {
+    let needs_alloc = match buf {
+        Some(b) => b.dim(SEQ_DIM)? < capacity,
+        None => true,
+    };
+    if needs_alloc {
+        let mut shape = src.dims().to_vec();
+        shape[SEQ_DIM] = capacity;
+        let fresh = Tensor::zeros(shape, src.dtype(), src.device())?;
+        if let Some(old) = buf.as_ref() {
+            if start > 0 {
+                fresh.slice_set(&old.narrow(SEQ_DIM, 0, start)?, SEQ_DIM, 0)?;
+            }
+        }
+        *buf = Some(fresh);
+    }
+    let b = buf.as_ref().expect("the buffer was allocated above");
+    b.slice_set(&src.contiguous()?, SEQ_DIM, start)?;
+    Ok(b.clone())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn grows_truncates_and_keeps_contents() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut cache = KvCache::new(1, 2);
+        let mut all = Vec::new();
+        for step in 0..5 {
+            let t = Tensor::full(step as f32, (1, 1, 1, 2), &dev)?;
+            cache.reserve(1);
+            let (k, _) = cache.append(0, &t, &t)?;
+            cache.commit(1);
+            all.push(step as f32);
+            let got: Vec<f32> = k.flatten_all()?.to_vec1()?;
+            let want: Vec<f32> = all.iter().flat_map(|&x| [x, x]).collect();
+            assert_eq!(got, want);
+        }
+        cache.truncate(2);
+        let t = Tensor::full(9f32, (1, 1, 1, 2), &dev)?;
+        cache.reserve(1);
+        let (k, _) = cache.append(0, &t, &t)?;
+        cache.commit(1);
+        assert_eq!(k.flatten_all()?.to_vec1::<f32>()?, vec![0., 0., 1., 1., 9., 9.]);
+        assert_eq!(cache.seq_len(), 3);
+        assert_eq!(k.dtype(), DType::F32);
+        Ok(())
+    }
+}

@@ -1,1 +1,368 @@
-//! TODO(model): text
+//! The thinker's text decoder (`Qwen2_5OmniThinkerTextModel`): Qwen2 blocks — GQA with q/k/v bias,
+//! RMSNorm, SwiGLU — with the 3-D multimodal rotary embedding (M-RoPE, `mrope_section`).
+//!
+//! Weights under `model.*` and `lm_head.weight` of the thinker (the embedding matrix when absent).
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{linear, linear_no_bias, Embedding, Linear, VarBuilder};
+
+use super::kv_cache::KvCache;
+use crate::config::TextConfig;
+
+/// 3-D position ids (t, h, w) of a run of tokens, as `get_rope_index` produces them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Positions3 {
+    pub t: Vec<i64>,
+    pub h: Vec<i64>,
+    pub w: Vec<i64>,
+}
+
+impl Positions3 {
+    /// Text positions `start..start+len` on all three axes.
+    pub fn text(start: i64, len: usize) -> Self {
+        let p: Vec<i64> = (start..start + len as i64).collect();
+        Self {
+            t: p.clone(),
+            h: p.clone(),
+            w: p,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.t.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.t.is_empty()
+    }
+
+    fn axis(&self, a: usize) -> &[i64] {
+        match a {
+            0 => &self.t,
+            1 => &self.h,
+            _ => &self.w,
+        }
+    }
+}
+
+/// RMSNorm computed in f32 whatever the weight dtype, as transformers' `Qwen2_5OmniRMSNorm`.
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    weight: Tensor,
+    eps: f64,
+}
+
+impl RmsNorm {
+    pub fn new(size: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get(size, "weight")?,
+            eps,
+        })
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.dtype() == DType::F32 {
+            return candle_nn::ops::rms_norm(x, &self.weight, self.eps as f32);
+        }
+        let ones = Tensor::ones(self.weight.dims1()?, DType::F32, x.device())?;
+        let normed = candle_nn::ops::rms_norm(&x.to_dtype(DType::F32)?, &ones, self.eps as f32)?;
+        normed.to_dtype(x.dtype())?.broadcast_mul(&self.weight)
+    }
+}
+
+/// cos/sin tables of M-RoPE: frequency i takes its angle from axis (section of i) mod 3.
+#[derive(Debug, Clone)]
+pub struct MultimodalRotary {
+    inv_freq: Vec<f32>,
+    /// axis (0 = t, 1 = h, 2 = w) of each of the head_dim/2 frequencies.
+    axis_of_freq: Vec<usize>,
+}
+
+impl MultimodalRotary {
+    pub fn new(cfg: &TextConfig) -> Self {
+        let dim = cfg.head_dim();
+        let theta = cfg.rope.rope_theta as f32;
+        // as transformers' compute_default_rope_parameters, in f32
+        let inv_freq = (0..dim / 2)
+            .map(|i| 1.0 / theta.powf((2 * i) as f32 / dim as f32))
+            .collect();
+        let axis_of_freq = cfg
+            .rope
+            .mrope_section
+            .iter()
+            .enumerate()
+            .flat_map(|(k, &n)| std::iter::repeat_n(k % 3, n))
+            .collect();
+        Self {
+            inv_freq,
+            axis_of_freq,
+        }
+    }
+
+    /// cos and sin, each `[len, head_dim/2]` in `dtype` (the rotate-half halves are identical).
+    pub fn cos_sin(&self, pos: &Positions3, dtype: DType, device: &Device) -> Result<(Tensor, Tensor)> {
+        let half = self.inv_freq.len();
+        let len = pos.len();
+        let mut cos = Vec::with_capacity(len * half);
+        let mut sin = Vec::with_capacity(len * half);
+        for l in 0..len {
+            for (i, &f) in self.inv_freq.iter().enumerate() {
+                let angle = pos.axis(self.axis_of_freq[i])[l] as f32 * f;
+                cos.push(angle.cos());
+                sin.push(angle.sin());
+            }
+        }
+        let cos = Tensor::from_vec(cos, (len, half), device)?.to_dtype(dtype)?;
+        let sin = Tensor::from_vec(sin, (len, half), device)?.to_dtype(dtype)?;
+        Ok((cos, sin))
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    num_heads: usize,
+    num_kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        let head_dim = cfg.head_dim();
+        let (h, kv) = (cfg.num_attention_heads, cfg.num_key_value_heads);
+        Ok(Self {
+            q_proj: linear(cfg.hidden_size, h * head_dim, vb.pp("q_proj"))?,
+            k_proj: linear(cfg.hidden_size, kv * head_dim, vb.pp("k_proj"))?,
+            v_proj: linear(cfg.hidden_size, kv * head_dim, vb.pp("v_proj"))?,
+            o_proj: linear_no_bias(h * head_dim, cfg.hidden_size, vb.pp("o_proj"))?,
+            num_heads: h,
+            num_kv_heads: kv,
+            head_dim,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        mask: Option<&Tensor>,
+        cache: &mut KvCache,
+        layer: usize,
+    ) -> Result<Tensor> {
+        let (b, l, _) = x.dims3()?;
+        let split = |t: Tensor, heads: usize| -> Result<Tensor> {
+            t.reshape((b, l, heads, self.head_dim))?.transpose(1, 2)?.contiguous()
+        };
+        let q = split(self.q_proj.forward(x)?, self.num_heads)?;
+        let k = split(self.k_proj.forward(x)?, self.num_kv_heads)?;
+        let v = split(self.v_proj.forward(x)?, self.num_kv_heads)?;
+        let q = candle_nn::rotary_emb::rope(&q, cos, sin)?;
+        let k = candle_nn::rotary_emb::rope(&k, cos, sin)?;
+        let (k, v) = cache.append(layer, &k, &v)?;
+        let n_rep = self.num_heads / self.num_kv_heads;
+        // GQA without materialising repeated K/V: the n_rep query heads of a kv group are contiguous
+        // (repeat_kv's order), so they become n_rep·L rows against that group's keys.
+        let q = q.reshape((b, self.num_kv_heads, n_rep * l, self.head_dim))?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let mut att = (q.matmul(&k.t()?)? * scale)?;
+        if let Some(mask) = mask {
+            att = att.broadcast_add(mask)?;
+        }
+        let att = if att.dtype() == DType::F32 {
+            candle_nn::ops::softmax_last_dim(&att)?
+        } else {
+            candle_nn::ops::softmax_last_dim(&att.to_dtype(DType::F32)?)?.to_dtype(att.dtype())?
+        };
+        let out = att.matmul(&v.contiguous()?)?; // [b, kv, n_rep·l, d]
+        let out = out
+            .reshape((b, self.num_heads, l, self.head_dim))?
+            .transpose(1, 2)?
+            .reshape((b, l, self.num_heads * self.head_dim))?;
+        self.o_proj.forward(&out)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl Mlp {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(Self {
+            gate_proj: linear_no_bias(h, i, vb.pp("gate_proj"))?,
+            up_proj: linear_no_bias(h, i, vb.pp("up_proj"))?,
+            down_proj: linear_no_bias(i, h, vb.pp("down_proj"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let gate = candle_nn::ops::silu(&self.gate_proj.forward(x)?)?;
+        self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct DecoderLayer {
+    self_attn: Attention,
+    mlp: Mlp,
+    input_layernorm: RmsNorm,
+    post_attention_layernorm: RmsNorm,
+}
+
+impl DecoderLayer {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+            input_layernorm: RmsNorm::new(cfg.hidden_size, cfg.rms_norm_eps, vb.pp("input_layernorm"))?,
+            post_attention_layernorm: RmsNorm::new(
+                cfg.hidden_size,
+                cfg.rms_norm_eps,
+                vb.pp("post_attention_layernorm"),
+            )?,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        mask: Option<&Tensor>,
+        cache: &mut KvCache,
+        layer: usize,
+    ) -> Result<Tensor> {
+        let h = self.input_layernorm.forward(x)?;
+        let x = (x + self.self_attn.forward(&h, cos, sin, mask, cache, layer)?)?;
+        let h = self.post_attention_layernorm.forward(&x)?;
+        x + self.mlp.forward(&h)?
+    }
+}
+
+/// The decoder with its embedding and LM head.
+#[derive(Debug, Clone)]
+pub struct TextModel {
+    embed_tokens: Embedding,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    lm_head: Linear,
+    rotary: MultimodalRotary,
+    cfg: TextConfig,
+    dtype: DType,
+    device: Device,
+}
+
+impl TextModel {
+    /// `vb` is rooted at the thinker: the decoder is `model.*`, the head `lm_head`.
+    pub fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        let vb_m = vb.pp("model");
+        let embed_weight = vb_m
+            .pp("embed_tokens")
+            .get((cfg.vocab_size, cfg.hidden_size), "weight")?;
+        let embed_tokens = Embedding::new(embed_weight.clone(), cfg.hidden_size);
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| DecoderLayer::new(cfg, vb_m.pp("layers").pp(i)))
+            .collect::<Result<Vec<_>>>()?;
+        let norm = RmsNorm::new(cfg.hidden_size, cfg.rms_norm_eps, vb_m.pp("norm"))?;
+        // "lm_head present ⇒ untied": transformers 4.57 and 5 read tie_word_embeddings at different
+        // config levels, the file is unambiguous.
+        let lm_head = if vb.contains_tensor("lm_head.weight") {
+            linear_no_bias(cfg.hidden_size, cfg.vocab_size, vb.pp("lm_head"))?
+        } else {
+            Linear::new(embed_weight, None)
+        };
+        Ok(Self {
+            embed_tokens,
+            layers,
+            norm,
+            lm_head,
+            rotary: MultimodalRotary::new(cfg),
+            cfg: cfg.clone(),
+            dtype: vb.dtype(),
+            device: vb.device().clone(),
+        })
+    }
+
+    pub fn config(&self) -> &TextConfig {
+        &self.cfg
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn new_cache(&self) -> KvCache {
+        KvCache::new(self.layers.len(), 512)
+    }
+
+    /// Token embeddings `[1, L, hidden]` of `ids`.
+    pub fn embed(&self, ids: &[u32]) -> Result<Tensor> {
+        let ids = Tensor::new(ids, &self.device)?.unsqueeze(0)?;
+        self.embed_tokens.forward(&ids)
+    }
+
+    /// Runs the decoder over `embeds` `[1, L, hidden]` at `positions`, appending to `cache`; returns
+    /// the final-normed hidden states `[1, L, hidden]`.
+    pub fn forward(&self, embeds: &Tensor, positions: &Positions3, cache: &mut KvCache) -> Result<Tensor> {
+        let (_, l, _) = embeds.dims3()?;
+        if positions.len() != l {
+            candle_core::bail!("{} position ids for {l} tokens", positions.len())
+        }
+        let (cos, sin) = self.rotary.cos_sin(positions, self.dtype, &self.device)?;
+        let offset = cache.seq_len();
+        let n_rep = self.cfg.num_attention_heads / self.cfg.num_key_value_heads;
+        let mask = if l > 1 {
+            Some(causal_mask(l, offset, n_rep, self.dtype, &self.device)?)
+        } else {
+            None
+        };
+        cache.reserve(l);
+        let mut x = embeds.to_dtype(self.dtype)?;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(&x, &cos, &sin, mask.as_ref(), cache, i)?;
+        }
+        cache.commit(l);
+        self.norm.forward(&x)
+    }
+
+    /// Logits `[.., vocab]` (f32) of hidden states.
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        self.lm_head.forward(hidden)?.to_dtype(DType::F32)
+    }
+}
+
+/// Additive causal mask `[n_rep·L, offset+L]` for L new tokens after `offset` cached ones, rows
+/// repeated for the n_rep query heads of a kv group.
+fn causal_mask(l: usize, offset: usize, n_rep: usize, dtype: DType, device: &Device) -> Result<Tensor> {
+    let total = offset + l;
+    let row: Vec<Vec<f32>> = (0..l)
+        .map(|i| {
+            (0..total)
+                .map(|j| if j > offset + i { f32::NEG_INFINITY } else { 0.0 })
+                .collect()
+        })
+        .collect();
+    let data: Vec<f32> = (0..n_rep).flat_map(|_| row.iter().flatten().copied()).collect();
+    Tensor::from_vec(data, (n_rep * l, total), device)?.to_dtype(dtype)
+}
+
+/// Index of the largest value of a 1-D f32 tensor (greedy decoding).
+pub fn argmax_last(logits: &Tensor) -> Result<u32> {
+    logits.argmax(D::Minus1)?.to_scalar::<u32>()
+}

@@ -1,0 +1,90 @@
+//! Arguments shared by the commands that load a model.
+
+use anyhow::Context;
+use candle_core::Device;
+use clap::Args;
+
+use crate::generate::SamplingParams;
+use crate::weights::{parse_dtype, LoadOptions};
+
+#[derive(Debug, Clone, Args)]
+pub struct ModelArgs {
+    /// Model directory, or a Hugging Face repo id already in the local cache.
+    #[arg(long)]
+    pub model: Option<String>,
+    /// Weight dtype: f32 (CPU default), bf16 (CUDA default) or f16.
+    #[arg(long)]
+    pub dtype: Option<String>,
+    /// Device: cpu, or cuda / cuda:N (needs the `cuda` build feature).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// PEFT LoRA adapter directory merged into the weights at load.
+    #[arg(long)]
+    pub lora: Option<std::path::PathBuf>,
+}
+
+impl ModelArgs {
+    pub fn device(&self) -> anyhow::Result<Device> {
+        parse_device(&self.device)
+    }
+
+    pub fn load_options(&self) -> anyhow::Result<LoadOptions> {
+        let dtype = self.dtype.as_deref().map(parse_dtype).transpose()?;
+        Ok(LoadOptions {
+            dtype,
+            lora: self.lora.clone(),
+            progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        })
+    }
+}
+
+pub fn parse_device(s: &str) -> anyhow::Result<Device> {
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        cuda if cuda.starts_with("cuda") => {
+            let ordinal = match cuda.strip_prefix("cuda:") {
+                Some(n) => n.parse().with_context(|| format!("bad device ordinal in {cuda:?}"))?,
+                None => 0,
+            };
+            Device::new_cuda(ordinal).with_context(|| format!("cannot open {cuda} (is the build's `cuda` feature on?)"))
+        }
+        other => anyhow::bail!("unknown device {other:?} (expected cpu or cuda[:N])"),
+    }
+}
+
+/// Sampling flags.
+#[derive(Debug, Clone, Args)]
+pub struct SamplingArgs {
+    /// Greedy decoding (the default unless --temperature is given).
+    #[arg(long, conflicts_with = "temperature")]
+    pub greedy: bool,
+    #[arg(long)]
+    pub temperature: Option<f64>,
+    #[arg(long)]
+    pub top_k: Option<usize>,
+    #[arg(long)]
+    pub top_p: Option<f64>,
+    #[arg(long, default_value_t = 1.0)]
+    pub repetition_penalty: f32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 256)]
+    pub max_new_tokens: usize,
+    /// Run exactly --max-new-tokens steps, ignoring end-of-sequence tokens.
+    #[arg(long)]
+    pub ignore_eos: bool,
+}
+
+impl SamplingArgs {
+    pub fn params(&self) -> anyhow::Result<SamplingParams> {
+        let p = SamplingParams {
+            temperature: if self.greedy { 0.0 } else { self.temperature.unwrap_or(0.0) },
+            top_k: self.top_k,
+            top_p: self.top_p,
+            repetition_penalty: self.repetition_penalty,
+            seed: self.seed,
+        };
+        p.validate().map_err(anyhow::Error::msg)?;
+        Ok(p)
+    }
+}

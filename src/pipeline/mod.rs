@@ -1,0 +1,258 @@
+//! One request, start to finish, on a loaded model: prompt assembly → encoders → prefill → decode
+//! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
+
+mod error;
+pub mod timings;
+
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use serde::Serialize;
+
+pub use error::PipelineError;
+pub use timings::Timings;
+
+use crate::dump::Dump;
+use crate::generate::stream::TextStreamer;
+use crate::generate::{self, FinishReason, Sampler, SamplingParams, StopConfig, Usage};
+use crate::model::text::Positions3;
+use crate::model::thinker::Thinker;
+use crate::prompt::conversation::Message;
+use crate::prompt::template;
+use crate::prompt::tokenizer::Tokenizer;
+use crate::weights::{Checkpoint, LoadOptions};
+
+/// A loaded model ready to serve requests.
+pub struct Pipeline {
+    pub name: String,
+    pub dir: Option<PathBuf>,
+    pub thinker: Thinker,
+    pub tokenizer: Tokenizer,
+    pub eos_token_ids: Vec<u32>,
+    pub device: Device,
+    pub dtype: DType,
+}
+
+/// Options of one generation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GenerateOptions {
+    pub max_new_tokens: usize,
+    pub ignore_eos: bool,
+    pub sampling: SamplingParams,
+}
+
+impl Default for GenerateOptions {
+    fn default() -> Self {
+        Self {
+            max_new_tokens: 256,
+            ignore_eos: false,
+            sampling: SamplingParams::greedy(),
+        }
+    }
+}
+
+/// The result of one generation.
+#[derive(Debug, Clone, Serialize)]
+pub struct GenerateOutput {
+    pub text: String,
+    pub finish_reason: FinishReason,
+    pub usage: Usage,
+    pub timings: Timings,
+    #[serde(skip)]
+    pub generated_ids: Vec<u32>,
+}
+
+impl Pipeline {
+    /// Loads a checkpoint directory (or a cached HF repo id).
+    pub fn load(model: &str, device: &Device, opts: &LoadOptions) -> Result<Self, PipelineError> {
+        let ckpt = Checkpoint::open(model, device, opts)?;
+        let thinker = Thinker::new(&ckpt.config.thinker, ckpt.var_builder())
+            .map_err(|e| PipelineError::Weights(e.to_string()))?;
+        ckpt.finish_loading()?;
+        let tokenizer = Tokenizer::from_model_dir(&ckpt.dir, Some(&ckpt.config.thinker))?;
+        let eos_token_ids = eos_ids(&ckpt.dir, &ckpt.config.thinker, &tokenizer)?;
+        Ok(Self {
+            name: model_name(model),
+            dir: Some(ckpt.dir.clone()),
+            thinker,
+            tokenizer,
+            eos_token_ids,
+            device: device.clone(),
+            dtype: ckpt.dtype,
+        })
+    }
+
+    /// Renders a text conversation (system message optional) through the chat template.
+    pub fn text_prompt_ids(&self, messages: &[Message]) -> Result<Vec<u32>, PipelineError> {
+        let text = template::render(messages, &self.tokenizer.names, true);
+        Ok(self.tokenizer.encode(&text)?)
+    }
+
+    /// Generates from a text-only prompt. `on_text` receives text deltas and may cancel.
+    pub fn generate_text(
+        &self,
+        prompt_ids: &[u32],
+        opts: &GenerateOptions,
+        mut dump: Option<&mut Dump>,
+        mut on_text: impl FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<GenerateOutput, PipelineError> {
+        let start = Instant::now();
+        let mut timings = Timings::default();
+        if prompt_ids.is_empty() {
+            return Err(PipelineError::InvalidRequest("the prompt is empty".into()));
+        }
+        // Text-only prompts take get_rope_index's 1-D branch: positions 0..L, delta 0.
+        let positions = Positions3::text(0, prompt_ids.len());
+        let embeds = self.thinker.text.embed(prompt_ids)?;
+        let mut cache = self.thinker.text.new_cache();
+        let t = Instant::now();
+        let hidden = self.thinker.prefill(&embeds, &positions, &mut cache)?;
+        let first_logits = if let Some(dump) = dump.as_deref_mut() {
+            let logits = self.thinker.text.logits(&hidden)?.squeeze(0)?;
+            record_prompt(dump, prompt_ids, &positions, 0, &logits)?;
+            let l = logits.dim(0)?;
+            logits.narrow(0, l - 1, 1)?.flatten_all()?.to_vec1()?
+        } else {
+            self.thinker.last_logits(&hidden)?
+        };
+        timings.prefill_ms = ms(t);
+        self.decode(prompt_ids, first_logits, &mut cache, 0, opts, start, timings, dump, &mut on_text)
+    }
+
+    /// The decode loop after a prefill, shared by every prompt kind.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn decode(
+        &self,
+        prompt_ids: &[u32],
+        first_logits: Vec<f32>,
+        cache: &mut crate::model::kv_cache::KvCache,
+        rope_delta: i64,
+        opts: &GenerateOptions,
+        start: Instant,
+        mut timings: Timings,
+        dump: Option<&mut Dump>,
+        on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<GenerateOutput, PipelineError> {
+        opts.sampling.validate().map_err(PipelineError::InvalidRequest)?;
+        let stop = StopConfig {
+            max_new_tokens: opts.max_new_tokens,
+            eos_token_ids: self.eos_token_ids.clone(),
+            ignore_eos: opts.ignore_eos,
+        };
+        let mut sampler = Sampler::new(opts.sampling.clone());
+        let mut streamer = TextStreamer::new();
+        let mut text = String::new();
+        let mut stream_error = None;
+        let mut first_token_at = None;
+        let decode_start = Instant::now();
+        let mut decoder = self.thinker.decoder(cache, rope_delta);
+        let generated = generate::generate(
+            first_logits,
+            &mut decoder,
+            prompt_ids,
+            &stop,
+            &mut sampler,
+            None,
+            |id| {
+                first_token_at.get_or_insert_with(Instant::now);
+                if self.eos_token_ids.contains(&id) {
+                    return ControlFlow::Continue(());
+                }
+                match streamer.push(&self.tokenizer, id) {
+                    Ok(delta) if !delta.is_empty() => {
+                        text.push_str(&delta);
+                        on_text(&delta)
+                    }
+                    Ok(_) => ControlFlow::Continue(()),
+                    Err(e) => {
+                        stream_error = Some(e);
+                        ControlFlow::Break(())
+                    }
+                }
+            },
+        )?;
+        if let Some(e) = stream_error {
+            return Err(e.into());
+        }
+        let tail = streamer.flush(&self.tokenizer)?;
+        if !tail.is_empty() {
+            text.push_str(&tail);
+            let _ = on_text(&tail);
+        }
+        if let Some(dump) = dump {
+            let ids: Vec<i64> = generated.ids.iter().map(|&i| i as i64).collect();
+            dump.put_i64("generated_ids", &ids, &[ids.len()])?;
+        }
+        let n = generated.ids.len();
+        timings.ttft_ms = first_token_at.map(|t| (t - start).as_secs_f64() * 1e3).unwrap_or(0.0);
+        let decode_s = decode_start.elapsed().as_secs_f64();
+        timings.decode_tokens_per_s = if n > 1 && decode_s > 0.0 { (n - 1) as f64 / decode_s } else { 0.0 };
+        timings.total_ms = ms(start);
+        Ok(GenerateOutput {
+            text,
+            finish_reason: generated.finish_reason,
+            usage: Usage::new(prompt_ids.len(), n),
+            timings,
+            generated_ids: generated.ids,
+        })
+    }
+}
+
+/// Records the prompt side of the dump contract.
+pub(crate) fn record_prompt(
+    dump: &mut Dump,
+    ids: &[u32],
+    positions: &Positions3,
+    rope_delta: i64,
+    logits: &Tensor,
+) -> Result<(), PipelineError> {
+    let l = ids.len();
+    let ids: Vec<i64> = ids.iter().map(|&i| i as i64).collect();
+    dump.put_i64("input_ids", &ids, &[l])?;
+    let pos: Vec<i64> = [&positions.t, &positions.h, &positions.w]
+        .iter()
+        .flat_map(|a| a.iter().copied())
+        .collect();
+    dump.put_i64("position_ids", &pos, &[3, l])?;
+    dump.put_i64("rope_deltas", &[rope_delta], &[1])?;
+    dump.put_f32("logits", logits)?;
+    Ok(())
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn model_name(model: &str) -> String {
+    Path::new(model)
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .filter(|n| !n.is_empty())
+        .unwrap_or_else(|| model.to_string())
+}
+
+/// Stop ids: `generation_config.json`'s `eos_token_id`, else the thinker config's, else `<|im_end|>`.
+fn eos_ids(dir: &Path, cfg: &crate::config::ThinkerConfig, tok: &Tokenizer) -> Result<Vec<u32>, PipelineError> {
+    let path = dir.join("generation_config.json");
+    if path.is_file() {
+        let text = std::fs::read_to_string(&path).map_err(|e| PipelineError::File {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| PipelineError::File {
+            path: path.clone(),
+            message: format!("invalid JSON: {e}"),
+        })?;
+        if let Some(v) = json.get("eos_token_id") {
+            if let Ok(ids) = serde_json::from_value::<crate::config::EosTokenIds>(v.clone()) {
+                return Ok(ids.to_vec());
+            }
+        }
+    }
+    if let Some(ids) = &cfg.eos_token_id {
+        return Ok(ids.to_vec());
+    }
+    Ok(vec![tok.special.im_end])
+}
