@@ -62,13 +62,15 @@ impl RmsNorm {
 }
 
 impl Module for RmsNorm {
+    /// Output in the weight's dtype; the input may be f32 (the residual stream) or the weight dtype.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if x.dtype() == DType::F32 {
-            return candle_nn::ops::rms_norm(x, &self.weight, self.eps as f32);
+        let dtype = self.weight.dtype();
+        if dtype == DType::F32 {
+            return candle_nn::ops::rms_norm(&x.to_dtype(DType::F32)?, &self.weight, self.eps as f32);
         }
         let ones = Tensor::ones(self.weight.dims1()?, DType::F32, x.device())?;
         let normed = candle_nn::ops::rms_norm(&x.to_dtype(DType::F32)?, &ones, self.eps as f32)?;
-        normed.to_dtype(x.dtype())?.broadcast_mul(&self.weight)
+        normed.to_dtype(dtype)?.broadcast_mul(&self.weight)
     }
 }
 
@@ -156,8 +158,13 @@ impl Attention {
         layer: usize,
     ) -> Result<Tensor> {
         let (b, l, _) = x.dims3()?;
+        // Rotary, scores, softmax and the KV cache are f32 whatever the weight dtype: bf16-rounded
+        // scores of magnitude ~10 move the softmax by percents.
         let split = |t: Tensor, heads: usize| -> Result<Tensor> {
-            t.reshape((b, l, heads, self.head_dim))?.transpose(1, 2)?.contiguous()
+            t.reshape((b, l, heads, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()?
+                .to_dtype(DType::F32)
         };
         let q = split(self.q_proj.forward(x)?, self.num_heads)?;
         let k = split(self.k_proj.forward(x)?, self.num_kv_heads)?;
@@ -174,16 +181,13 @@ impl Attention {
         if let Some(mask) = mask {
             att = att.broadcast_add(mask)?;
         }
-        let att = if att.dtype() == DType::F32 {
-            candle_nn::ops::softmax_last_dim(&att)?
-        } else {
-            candle_nn::ops::softmax_last_dim(&att.to_dtype(DType::F32)?)?.to_dtype(att.dtype())?
-        };
+        let att = candle_nn::ops::softmax_last_dim(&att)?;
         let out = att.matmul(&v.contiguous()?)?; // [b, kv, n_rep·l, d]
         let out = out
             .reshape((b, self.num_heads, l, self.head_dim))?
             .transpose(1, 2)?
-            .reshape((b, l, self.num_heads * self.head_dim))?;
+            .reshape((b, l, self.num_heads * self.head_dim))?
+            .to_dtype(x.dtype())?;
         self.o_proj.forward(&out)
     }
 }
@@ -208,8 +212,10 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let gate = candle_nn::ops::silu(&self.gate_proj.forward(x)?)?;
-        self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
+        // The gated product in f32: in bf16 it is one more rounding of the same magnitude.
+        let gate = candle_nn::ops::silu(&self.gate_proj.forward(x)?.to_dtype(DType::F32)?)?;
+        let up = self.up_proj.forward(x)?.to_dtype(DType::F32)?;
+        self.down_proj.forward(&(gate * up)?.to_dtype(x.dtype())?)
     }
 }
 
@@ -244,10 +250,13 @@ impl DecoderLayer {
         cache: &mut KvCache,
         layer: usize,
     ) -> Result<Tensor> {
+        // The residual stream stays in f32 whatever the weight dtype: in bf16 its rounding at every
+        // block is the largest error source, and it costs one conversion per block output.
         let h = self.input_layernorm.forward(x)?;
-        let x = (x + self.self_attn.forward(&h, cos, sin, mask, cache, layer)?)?;
+        let attn = self.self_attn.forward(&h, cos, sin, mask, cache, layer)?;
+        let x = (x + attn.to_dtype(DType::F32)?)?;
         let h = self.post_attention_layernorm.forward(&x)?;
-        x + self.mlp.forward(&h)?
+        x + self.mlp.forward(&h)?.to_dtype(DType::F32)?
     }
 }
 
@@ -324,16 +333,16 @@ impl TextModel {
         if positions.len() != l {
             candle_core::bail!("{} position ids for {l} tokens", positions.len())
         }
-        let (cos, sin) = self.rotary.cos_sin(positions, self.dtype, &self.device)?;
+        let (cos, sin) = self.rotary.cos_sin(positions, DType::F32, &self.device)?;
         let offset = cache.seq_len();
         let n_rep = self.cfg.num_attention_heads / self.cfg.num_key_value_heads;
         let mask = if l > 1 {
-            Some(causal_mask(l, offset, n_rep, self.dtype, &self.device)?)
+            Some(causal_mask(l, offset, n_rep, &self.device)?)
         } else {
             None
         };
         cache.reserve(l);
-        let mut x = embeds.to_dtype(self.dtype)?;
+        let mut x = embeds.to_dtype(DType::F32)?;
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(&x, &cos, &sin, mask.as_ref(), cache, i)?;
         }
@@ -349,7 +358,7 @@ impl TextModel {
 
 /// Additive causal mask `[n_rep·L, offset+L]` for L new tokens after `offset` cached ones, rows
 /// repeated for the n_rep query heads of a kv group.
-fn causal_mask(l: usize, offset: usize, n_rep: usize, dtype: DType, device: &Device) -> Result<Tensor> {
+fn causal_mask(l: usize, offset: usize, n_rep: usize, device: &Device) -> Result<Tensor> {
     let total = offset + l;
     let row: Vec<Vec<f32>> = (0..l)
         .map(|i| {
@@ -359,7 +368,7 @@ fn causal_mask(l: usize, offset: usize, n_rep: usize, dtype: DType, device: &Dev
         })
         .collect();
     let data: Vec<f32> = (0..n_rep).flat_map(|_| row.iter().flatten().copied()).collect();
-    Tensor::from_vec(data, (n_rep * l, total), device)?.to_dtype(dtype)
+    Tensor::from_vec(data, (n_rep * l, total), device)
 }
 
 /// Index of the largest value of a 1-D f32 tensor (greedy decoding).
