@@ -94,12 +94,27 @@ impl ModelConfig {
                 })
             }
         };
+        let mut thinker_value = thinker_value;
+        normalise_old_vision_keys(&mut thinker_value);
         let thinker: ThinkerConfig = serde_json::from_value(thinker_value).map_err(json)?;
         thinker.validate().map_err(|message| ConfigError::Invalid {
             path: origin.to_string(),
             message,
         })?;
         Ok(Self { kind, thinker })
+    }
+}
+
+/// Released files carry both `embed_dim` and `hidden_size` (and `in_chans` beside `in_channels`) in
+/// `vision_config`; the new names win, the old ones fill in when alone.
+fn normalise_old_vision_keys(thinker: &mut Value) {
+    let Some(vision) = thinker.get_mut("vision_config").and_then(Value::as_object_mut) else {
+        return;
+    };
+    for (old, new) in [("embed_dim", "hidden_size"), ("in_chans", "in_channels")] {
+        if let Some(v) = vision.remove(old) {
+            vision.entry(new).or_insert(v);
+        }
     }
 }
 
@@ -316,7 +331,7 @@ fn text_rope(raw: &RawTextConfig) -> Result<TextRope, String> {
 pub struct VisionConfig {
     #[serde(default = "defaults::vision_depth")]
     pub depth: usize,
-    #[serde(default = "defaults::vision_hidden_size", alias = "embed_dim")]
+    #[serde(default = "defaults::vision_hidden_size")]
     pub hidden_size: usize,
     #[serde(default = "defaults::silu")]
     pub hidden_act: String,
@@ -324,7 +339,7 @@ pub struct VisionConfig {
     pub intermediate_size: usize,
     #[serde(default = "defaults::vision_num_heads")]
     pub num_heads: usize,
-    #[serde(default = "defaults::three", alias = "in_chans")]
+    #[serde(default = "defaults::three")]
     pub in_channels: usize,
     #[serde(default = "defaults::patch_size")]
     pub patch_size: usize,

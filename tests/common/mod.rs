@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
 
+#[allow(unused_imports)]
 pub use echovla::tensor_util::rel_l2;
 
 /// `tests/fixtures/<rel>`.
