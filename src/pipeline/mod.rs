@@ -2,6 +2,7 @@
 //! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
 
 mod error;
+pub mod request;
 pub mod timings;
 
 use std::ops::ControlFlow;

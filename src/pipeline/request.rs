@@ -1,0 +1,75 @@
+//! What a request hands the pipeline: media as received (encoded bytes, with a name for errors), in
+//! the caller's order, plus generation options. Decoding happens inside the pipeline so that every
+//! front end (CLI, HTTP, WebSocket) shares one path and one set of limits.
+
+use crate::audio::wav::{AudioClip, PcmFormat};
+use crate::prompt::conversation::{Message, PartKind};
+
+use super::GenerateOptions;
+
+/// Encoded bytes of one file or request part.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EncodedMedia {
+    pub bytes: Vec<u8>,
+    /// File name or request part, for error messages.
+    pub origin: String,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum AudioInput {
+    /// A WAV file.
+    Wav(EncodedMedia),
+    /// Raw little-endian PCM.
+    Pcm {
+        media: EncodedMedia,
+        format: PcmFormat,
+        sample_rate_hz: u32,
+        channels: u16,
+    },
+    /// Already decoded (mono, any rate).
+    Samples(AudioClip),
+}
+
+/// A media part of a conversation.
+#[derive(Debug, Clone, PartialEq)]
+pub enum MediaInput {
+    Image(EncodedMedia),
+    Audio(AudioInput),
+    /// Camera frames at `fps`; `audio_track` is sound that belongs to them (audio-in-video).
+    Video {
+        frames: Vec<EncodedMedia>,
+        fps: f64,
+        audio_track: Option<AudioInput>,
+    },
+}
+
+/// A conversation whose media parts carry their data.
+pub type Conversation = Vec<Message<MediaInput>>;
+
+/// Per-request options beyond sampling.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RequestOptions {
+    pub generate: GenerateOptions,
+    /// Enforce the canonical CoT format on the token stream.
+    pub constrain_cot: bool,
+    /// Image detail overrides (pixels after resizing).
+    pub min_pixels: Option<usize>,
+    pub max_pixels: Option<usize>,
+}
+
+/// A driving request: a camera image or frames, a spoken command, optional text.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PlanRequest {
+    pub image: Option<EncodedMedia>,
+    /// Frames of a camera stream (used instead of `image`), at `fps`.
+    pub frames: Vec<EncodedMedia>,
+    pub fps: Option<f64>,
+    pub audio: Option<AudioInput>,
+    /// Text of the user turn; the model's default driving prompt when absent.
+    pub prompt: Option<String>,
+    /// System prompt; the model's default driving system prompt when absent.
+    pub system: Option<String>,
+    /// Order of the user turn's parts; image (or video), audio, text by default.
+    pub order: Option<Vec<PartKind>>,
+    pub options: RequestOptions,
+}
