@@ -21,3 +21,10 @@ pub enum PipelineError {
     #[error(transparent)]
     Dump(#[from] DumpError),
 }
+
+impl PipelineError {
+    /// Whether the request itself was at fault (bad media, bad options) rather than the server.
+    pub fn is_client_error(&self) -> bool {
+        matches!(self, PipelineError::InvalidRequest(_))
+    }
+}
