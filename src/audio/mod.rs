@@ -4,5 +4,8 @@
 pub mod arousal;
 pub mod augment;
 pub mod mel;
+pub mod onset;
+pub mod pitch;
 pub mod resample;
+pub mod stft;
 pub mod wav;

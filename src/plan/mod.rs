@@ -5,3 +5,8 @@ pub mod cot;
 pub mod eval;
 pub mod modulate;
 pub mod plot;
+pub mod types;
+pub mod waypoint_list;
+
+pub use cot::{render_canonical, PlanParser, PlanParserError};
+pub use types::{Emotion, Frame, Plan, Waypoint};
