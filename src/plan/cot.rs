@@ -270,12 +270,12 @@ fn read_arousal(value: &str, line: usize, warnings: &mut Vec<String>) -> Option<
         .find(|t| !t.is_empty())
         .unwrap_or("");
     let (token, scale) = match token.strip_suffix('%') {
-        Some(t) => (t, 0.01),
+        Some(t) => (t, 100.0),
         None => (token.trim_end_matches('.'), 1.0),
     };
     match parse_number(token) {
         Ok(v) => {
-            let v = v * scale;
+            let v = v / scale;
             if (0.0..=1.0).contains(&v) {
                 Some(v)
             } else {
