@@ -3,6 +3,7 @@
 
 pub mod cot;
 pub mod eval;
+pub mod geometry;
 pub mod modulate;
 pub mod plot;
 pub mod types;
