@@ -8,4 +8,5 @@ pub mod onset;
 pub mod pitch;
 pub mod resample;
 pub mod stft;
+pub mod stretch;
 pub mod wav;
