@@ -1,11 +1,13 @@
 //! Plans: CoT parsing into typed trajectories, and the paper's trajectory tools (modulation,
 //! open-loop evaluation, plots).
 
+pub mod camera;
 pub mod cot;
 pub mod eval;
 pub mod geometry;
 pub mod modulate;
 pub mod plot;
+pub mod remote;
 pub mod types;
 pub mod waypoint_list;
 

@@ -1,0 +1,150 @@
+//! `echovla eval`: open-loop L2 / collision (EVAL.md), from files (`--pred P --gt G`) or by running a
+//! dataset through a server (`--server URL --dataset D`); prints the paper's Table I as markdown, or
+//! the report as JSON with `--json`.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::plan::eval::{
+    evaluate, markdown_table, read_jsonl, Convention, EvalReport, GroundTruth, Prediction,
+};
+use crate::plan::remote::{run_dataset, DatasetSample, RemoteConfig};
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Predictions (JSON Lines: token, trajectory).
+    #[arg(long, requires = "gt", conflicts_with_all = ["server", "dataset"])]
+    pub pred: Option<PathBuf>,
+    /// Ground truth (JSON Lines: token, trajectory, mask?, objects?).
+    #[arg(long, requires = "pred")]
+    pub gt: Option<PathBuf>,
+    /// Base URL of a running echovla server; every dataset sample goes to URL/v1/plan.
+    #[arg(long, requires = "dataset")]
+    pub server: Option<String>,
+    /// Dataset (JSON Lines: token, image, audio, prompt?, trajectory, objects?).
+    #[arg(long, requires = "server")]
+    pub dataset: Option<PathBuf>,
+    /// Requests in flight at once.
+    #[arg(long, default_value_t = 4)]
+    pub concurrency: usize,
+    /// Seconds before one request is given up.
+    #[arg(long, default_value_t = 300)]
+    pub timeout_s: u64,
+    /// Write the per-sample server results here (JSON Lines).
+    #[arg(long)]
+    pub results: Option<PathBuf>,
+    /// uniad: value at each horizon; stp3: mean up to each horizon.
+    #[arg(long, default_value = "uniad")]
+    pub convention: Convention,
+    /// Row label of the table.
+    #[arg(long, default_value = "Ours")]
+    pub name: String,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let report = match (&args.pred, &args.gt, &args.server, &args.dataset) {
+        (Some(pred), Some(gt), None, None) => from_files(pred, gt, args.convention)?,
+        (None, None, Some(url), Some(dataset)) => from_server(url, dataset, &args)?,
+        _ => bail!("give either --pred and --gt, or --server and --dataset"),
+    };
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).context("serialising the report")?
+        );
+    } else {
+        print!("{}", markdown_table(&[(&args.name, &report)]));
+        for p in &report.problems {
+            let line = p.line.map_or(String::new(), |l| format!(":{l}"));
+            let token = p.token.as_deref().map_or(String::new(), |t| format!(" [{t}]"));
+            eprintln!("{}{line}{token}: {}", p.file, p.message);
+        }
+    }
+    Ok(())
+}
+
+fn read(path: &Path) -> anyhow::Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
+}
+
+fn from_files(pred: &Path, gt: &Path, convention: Convention) -> anyhow::Result<EvalReport> {
+    let (pred_name, gt_name) = (pred.display().to_string(), gt.display().to_string());
+    let (truths, mut problems) = read_jsonl::<GroundTruth>(&read(gt)?, &gt_name);
+    let (predictions, pred_problems) = read_jsonl::<Prediction>(&read(pred)?, &pred_name);
+    problems.extend(pred_problems);
+    Ok(evaluate(
+        &predictions,
+        &truths,
+        convention,
+        (&pred_name, &gt_name),
+        problems,
+    ))
+}
+
+fn from_server(url: &str, dataset: &Path, args: &EvalArgs) -> anyhow::Result<EvalReport> {
+    let name = dataset.display().to_string();
+    let (samples, mut problems) = read_jsonl::<DatasetSample>(&read(dataset)?, &name);
+    let cfg = RemoteConfig {
+        url: url.to_string(),
+        base_dir: dataset
+            .parent()
+            .map_or_else(|| PathBuf::from("."), Path::to_path_buf),
+        concurrency: args.concurrency,
+        timeout: Duration::from_secs(args.timeout_s),
+    };
+    let bar = ProgressBar::new(samples.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} samples, {msg} [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let failures = std::sync::atomic::AtomicUsize::new(0);
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    let results = runtime.block_on(run_dataset(&cfg, &samples, |r| {
+        if r.error.is_some() {
+            failures.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        bar.set_message(format!(
+            "{} failed",
+            failures.load(std::sync::atomic::Ordering::Relaxed)
+        ));
+        bar.inc(1);
+    }));
+    bar.finish();
+    if let Some(path) = &args.results {
+        let lines: Vec<String> = results
+            .iter()
+            .map(serde_json::to_string)
+            .collect::<Result<_, _>>()
+            .context("serialising the per-sample results")?;
+        std::fs::write(path, lines.join("\n") + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let truths: Vec<(usize, GroundTruth)> = samples
+        .iter()
+        .map(|(line, s)| (*line, s.ground_truth()))
+        .collect();
+    let mut predictions = Vec::new();
+    for r in &results {
+        match r.to_prediction(&name) {
+            Ok(p) => predictions.push((r.line, p)),
+            Err(problem) => problems.push(problem),
+        }
+    }
+    // A failed sample is reported once, as the server problem, not again as "no prediction".
+    let mut report = evaluate(&predictions, &truths, args.convention, (&name, &name), problems);
+    let failed: Vec<&str> = results
+        .iter()
+        .filter(|r| r.error.is_some())
+        .map(|r| r.token.as_str())
+        .collect();
+    report.problems.retain(|p| {
+        !(p.message == "no prediction for this token"
+            && p.token.as_deref().is_some_and(|t| failed.contains(&t)))
+    });
+    Ok(report)
+}
