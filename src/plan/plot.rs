@@ -160,6 +160,8 @@ pub fn render_bev(input: &PlotInput, width: u32, height: u32) -> Result<RgbImage
         if text {
             mesh.x_desc("lateral (m, left positive)")
                 .y_desc("forward (m)")
+                .label_style((FONT, 13))
+                .axis_desc_style((FONT, 14))
                 .x_label_formatter(&|v| format!("{:.0}", -v));
         } else {
             mesh.x_labels(0).y_labels(0);
@@ -255,7 +257,11 @@ fn draw_colour_bar<DB: DrawingBackend>(
     let mut mesh = chart.configure_mesh();
     mesh.disable_x_mesh().disable_y_mesh().disable_x_axis();
     if text {
-        mesh.y_desc("speed (m/s)").y_labels(6);
+        mesh.y_desc("speed (m/s)")
+            .y_labels(6)
+            .y_label_formatter(&|v| format!("{v:.1}"))
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14));
     } else {
         mesh.y_labels(0);
     }
@@ -278,25 +284,33 @@ pub fn render_on_camera(
     let (vmin, vmax) = speed_bounds(&speeds);
     {
         let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
-        let project = |x: f64, y: f64| calib.project([x, y, 0.0]).map(|(u, v)| (u as i32, v as i32));
+        let size = (width as f64, height as f64);
+        let project = |x: f64, y: f64| calib.project([x, y, 0.0]);
+        let segment = |a: Option<(f64, f64)>, b: Option<(f64, f64)>, style: ShapeStyle| {
+            match (a, b) {
+                (Some(a), Some(b)) => match clip_segment(a, b, size) {
+                    Some((a, b)) => root.draw(&PathElement::new(vec![a, b], style)).map_err(draw_err),
+                    None => Ok(()),
+                },
+                _ => Ok(()),
+            }
+        };
+        let red = RGBColor(220, 50, 50);
         if let Some(gt) = input.ground_truth {
-            let pixels: Vec<(i32, i32)> = gt.iter().filter_map(|p| project(p[0], p[1])).collect();
-            root.draw(&PathElement::new(pixels.clone(), RGBColor(220, 50, 50).stroke_width(3)))
-                .map_err(draw_err)?;
-            for p in pixels {
-                root.draw(&Cross::new(p, 6, RGBColor(220, 50, 50).stroke_width(2)))
-                    .map_err(draw_err)?;
+            let pixels: Vec<Option<(f64, f64)>> = gt.iter().map(|p| project(p[0], p[1])).collect();
+            for w in pixels.windows(2) {
+                segment(w[0], w[1], red.stroke_width(3))?;
+            }
+            for p in pixels.iter().flatten().filter_map(|&p| inside(p, size)) {
+                root.draw(&Cross::new(p, 6, red.stroke_width(2))).map_err(draw_err)?;
             }
         }
         let mut prev = project(0.0, 0.0);
         for (w, &v) in input.predicted.iter().zip(&speeds) {
             let colour = ViridisRGB::get_color_normalized(v, vmin, vmax);
             let p = project(w.x, w.y);
-            if let (Some(a), Some(b)) = (prev, p) {
-                root.draw(&PathElement::new(vec![a, b], colour.stroke_width(5)))
-                    .map_err(draw_err)?;
-            }
-            if let Some(b) = p {
+            segment(prev, p, colour.stroke_width(5))?;
+            if let Some(b) = p.and_then(|p| inside(p, size)) {
                 root.draw(&Circle::new(b, 7, colour.filled())).map_err(draw_err)?;
             }
             prev = p;
@@ -305,6 +319,37 @@ pub fn render_on_camera(
     }
     RgbImage::from_raw(width, height, buf)
         .ok_or_else(|| PlotError::Draw("the pixel buffer does not match the image size".into()))
+}
+
+/// The pixel of `p` when it lies in the image.
+fn inside(p: (f64, f64), (w, h): (f64, f64)) -> Option<(i32, i32)> {
+    (p.0 >= 0.0 && p.0 < w && p.1 >= 0.0 && p.1 < h).then_some((p.0 as i32, p.1 as i32))
+}
+
+/// The part of segment a–b inside the image (Liang–Barsky), in pixels.
+fn clip_segment(
+    a: (f64, f64),
+    b: (f64, f64),
+    (w, h): (f64, f64),
+) -> Option<((i32, i32), (i32, i32))> {
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let (mut t0, mut t1) = (0.0f64, 1.0f64);
+    for (p, q) in [(-dx, a.0), (dx, w - 1.0 - a.0), (-dy, a.1), (dy, h - 1.0 - a.1)] {
+        if p == 0.0 {
+            if q < 0.0 {
+                return None;
+            }
+        } else {
+            let r = q / p;
+            if p < 0.0 {
+                t0 = t0.max(r);
+            } else {
+                t1 = t1.min(r);
+            }
+        }
+    }
+    let at = |t: f64| ((a.0 + t * dx).round() as i32, (a.1 + t * dy).round() as i32);
+    (t0 <= t1).then(|| (at(t0), at(t1)))
 }
 
 pub fn read_image(path: &Path) -> Result<RgbImage, PlotError> {
