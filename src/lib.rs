@@ -8,6 +8,7 @@ pub mod audio;
 pub mod cli;
 pub mod config;
 pub mod dump;
+pub mod engine;
 pub mod generate;
 pub mod model;
 pub mod pipeline;

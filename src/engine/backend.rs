@@ -1,0 +1,20 @@
+//! What the worker thread drives: one model, called from one thread. A batching backend can later
+//! grow a `run_batch` beside `run` without changing the engine's interface to front ends.
+
+use std::ops::ControlFlow;
+
+use super::task::{Completion, Task};
+use crate::pipeline::PipelineError;
+
+pub trait Backend: Send + 'static {
+    /// The model id clients see (`/v1/models`, the `model` field of responses).
+    fn model_name(&self) -> String;
+
+    /// Runs one task. `on_text` receives text deltas as they are decoded; returning `Break` stops
+    /// generation (the result then has `finish_reason` `Cancelled`).
+    fn run(
+        &mut self,
+        task: &Task,
+        on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<Completion, PipelineError>;
+}

@@ -1,0 +1,225 @@
+//! The inference engine: one model on a dedicated worker thread, fed through a bounded admission
+//! queue, streaming tokens back over channels.
+//!
+//! Front ends (HTTP, WebSocket) call [`Engine::submit`] and read [`Event`]s from the returned
+//! [`JobHandle`]; dropping the handle, or cancelling its token, stops the work at the next token and
+//! frees its KV cache. Deadlines are checked at dequeue and between tokens. Batching can be added
+//! behind `submit` (the worker would take several jobs from `pop_batch` at once) without changing
+//! this interface.
+
+pub mod backend;
+pub mod cancel;
+mod error;
+pub mod metrics;
+pub mod pipeline_backend;
+mod queue;
+pub mod task;
+mod worker;
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, RwLock};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use tokio::sync::mpsc;
+
+pub use backend::Backend;
+pub use cancel::{CancelReason, CancelToken};
+pub use error::EngineError;
+pub use metrics::{EngineMetrics, MetricsRegistry};
+pub use pipeline_backend::PipelineBackend;
+pub use task::{Completion, Event, JobHandle, Submission, Task};
+
+use queue::{AdmissionQueue, PushError};
+use task::Job;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct EngineConfig {
+    /// Requests that may wait for the model; one more beyond these is refused.
+    pub queue_capacity: usize,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        Self { queue_capacity: 16 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum EngineState {
+    Loading,
+    Ready,
+    Failed(String),
+    /// Shutting down: no new work is admitted.
+    Draining,
+}
+
+pub(crate) struct Shared {
+    queue: AdmissionQueue<Job>,
+    state: RwLock<EngineState>,
+    model: RwLock<Option<String>>,
+    running: Mutex<Option<CancelToken>>,
+    metrics: EngineMetrics,
+    /// Moving average of one job's service time, for `Retry-After`.
+    service_ms_avg: AtomicU64,
+}
+
+impl Shared {
+    fn set_state(&self, state: EngineState) {
+        let mut current = self.state.write().unwrap_or_else(|p| p.into_inner());
+        // Draining is final: a load that finishes during shutdown does not reopen the server.
+        if *current != EngineState::Draining {
+            *current = state;
+        }
+    }
+
+    fn set_model(&self, name: String) {
+        *self.model.write().unwrap_or_else(|p| p.into_inner()) = Some(name);
+    }
+
+    fn set_running(&self, token: Option<CancelToken>) {
+        *self.running.lock().unwrap_or_else(|p| p.into_inner()) = token;
+    }
+
+    fn record_service_time(&self, took: Duration) {
+        let ms = took.as_millis().min(u64::MAX as u128) as u64;
+        let old = self.service_ms_avg.load(Ordering::Relaxed);
+        let new = if old == 0 { ms } else { (old * 7 + ms) / 8 };
+        self.service_ms_avg.store(new, Ordering::Relaxed);
+    }
+}
+
+/// A cheap, cloneable handle to the engine.
+#[derive(Clone)]
+pub struct Engine {
+    shared: Arc<Shared>,
+    worker: Arc<Mutex<Option<JoinHandle<()>>>>,
+}
+
+impl Engine {
+    /// Starts the worker thread, which first runs `load` (the server answers 503 meanwhile).
+    pub fn start<B, F>(config: &EngineConfig, registry: &MetricsRegistry, load: F) -> Engine
+    where
+        B: Backend,
+        F: FnOnce() -> Result<B, String> + Send + 'static,
+    {
+        let shared = Arc::new(Shared {
+            queue: AdmissionQueue::new(config.queue_capacity.max(1)),
+            state: RwLock::new(EngineState::Loading),
+            model: RwLock::new(None),
+            running: Mutex::new(None),
+            metrics: EngineMetrics::new(registry),
+            service_ms_avg: AtomicU64::new(0),
+        });
+        let worker_shared = shared.clone();
+        let worker = std::thread::Builder::new()
+            .name("echovla-model".into())
+            .spawn(move || worker::run(worker_shared, load));
+        let worker = match worker {
+            Ok(handle) => Some(handle),
+            Err(e) => {
+                shared.set_state(EngineState::Failed(format!("cannot start the model thread: {e}")));
+                None
+            }
+        };
+        Engine {
+            shared,
+            worker: Arc::new(Mutex::new(worker)),
+        }
+    }
+
+    pub fn state(&self) -> EngineState {
+        self.shared
+            .state
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// The loaded model's id; `None` while loading.
+    pub fn model_name(&self) -> Option<String> {
+        self.shared
+            .model
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    pub fn queue_capacity(&self) -> usize {
+        self.shared.queue.capacity()
+    }
+
+    /// Admits a task or refuses it at once (loading, draining, queue full).
+    pub fn submit(&self, submission: Submission) -> Result<JobHandle, EngineError> {
+        match self.state() {
+            EngineState::Ready => {}
+            EngineState::Loading => return Err(EngineError::Loading),
+            EngineState::Failed(message) => return Err(EngineError::LoadFailed(message)),
+            EngineState::Draining => return Err(EngineError::ShuttingDown),
+        }
+        let (tx, rx) = mpsc::unbounded_channel();
+        let cancel = CancelToken::new();
+        let job = Job {
+            id: submission.id.clone(),
+            task: submission.task,
+            deadline: submission.deadline,
+            cancel: cancel.clone(),
+            events: tx,
+            submitted_at: Instant::now(),
+        };
+        match self.shared.queue.try_push(job) {
+            Ok(depth) => {
+                self.shared.metrics.queue_depth.set(depth as f64);
+                Ok(JobHandle::new(submission.id, rx, cancel))
+            }
+            Err(PushError::Full(_)) => Err(EngineError::QueueFull {
+                capacity: self.shared.queue.capacity(),
+                retry_after_s: self.retry_after_s(),
+            }),
+            Err(PushError::Closed(_)) => Err(EngineError::ShuttingDown),
+        }
+    }
+
+    /// Roughly when a slot frees up: the queue's length times the average service time.
+    fn retry_after_s(&self) -> u64 {
+        let avg_ms = self.shared.service_ms_avg.load(Ordering::Relaxed).max(1000);
+        let waiting = self.shared.queue.len() as u64 + 1;
+        (avg_ms * waiting).div_ceil(1000).clamp(1, 600)
+    }
+
+    /// Stops admitting work; queued and running jobs go on (see [`Engine::cancel_all`]).
+    pub fn begin_drain(&self) {
+        *self.shared.state.write().unwrap_or_else(|p| p.into_inner()) = EngineState::Draining;
+        self.shared.queue.close();
+    }
+
+    /// Cancels the running job and everything queued.
+    pub fn cancel_all(&self, reason: CancelReason) {
+        self.shared.queue.for_each(|job| job.cancel.cancel(reason));
+        if let Some(token) = &*self.shared.running.lock().unwrap_or_else(|p| p.into_inner()) {
+            token.cancel(reason);
+        }
+    }
+
+    /// Waits up to `timeout` for the worker thread to exit (after [`Engine::begin_drain`]); whether it did.
+    pub fn wait_stopped(&self, timeout: Duration) -> bool {
+        let until = Instant::now() + timeout;
+        let mut slot = self.worker.lock().unwrap_or_else(|p| p.into_inner());
+        let Some(handle) = slot.as_ref() else {
+            return true;
+        };
+        while !handle.is_finished() {
+            if Instant::now() >= until {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        if let Some(handle) = slot.take() {
+            let _ = handle.join();
+        }
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,156 @@
+//! The model worker: one OS thread that owns the backend, takes jobs from the admission queue and
+//! streams their tokens back. Model calls never run on tokio's threads, and a panic inside one job is
+//! caught here, reported to that job's caller, and the thread goes on with the next.
+
+use std::any::Any;
+use std::ops::ControlFlow;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Arc;
+use std::time::Instant;
+
+use super::backend::Backend;
+use super::cancel::CancelReason;
+use super::error::EngineError;
+use super::metrics::Outcome;
+use super::task::{Completion, Event, Job};
+use super::{EngineState, Shared};
+use crate::generate::FinishReason;
+
+/// Loads the model, then serves jobs until the queue is closed and drained.
+pub(crate) fn run<B: Backend>(shared: Arc<Shared>, load: impl FnOnce() -> Result<B, String>) {
+    let mut backend = match catch_unwind(AssertUnwindSafe(load)) {
+        Ok(Ok(backend)) => backend,
+        Ok(Err(message)) => return shared.load_failed(message),
+        Err(payload) => return shared.load_failed(format!("panicked: {}", panic_message(&*payload))),
+    };
+    shared.loaded(backend.model_name());
+    while let Some(jobs) = shared.queue.pop_batch(1) {
+        shared.metrics.queue_depth.set(shared.queue.len() as f64);
+        for job in jobs {
+            run_job(&shared, &mut backend, job);
+        }
+    }
+    tracing::info!("model worker stopped");
+}
+
+fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
+    let metrics = &shared.metrics;
+    let started = Instant::now();
+    metrics
+        .queue_wait
+        .record((started - job.submitted_at).as_secs_f64());
+    let span = tracing::info_span!("job", request_id = %job.id);
+    let _entered = span.enter();
+    if let Some(reason) = job.stop_reason(started) {
+        tracing::info!(%reason, "cancelled while queued");
+        return finish(shared, &job, Err(cancelled(reason)), started);
+    }
+    shared.set_running(Some(job.cancel.clone()));
+    metrics.in_flight.increment(1.0);
+    let _ = job.events.send(Event::Started);
+    let mut first_token = false;
+    let mut on_text = |delta: &str| {
+        let now = Instant::now();
+        if !first_token {
+            first_token = true;
+            metrics.ttft.record((now - job.submitted_at).as_secs_f64());
+        }
+        if job.stop_reason(now).is_some() {
+            return ControlFlow::Break(());
+        }
+        if job.events.send(Event::Token(delta.to_string())).is_err() {
+            job.cancel.cancel(CancelReason::ClientGone);
+            return ControlFlow::Break(());
+        }
+        ControlFlow::Continue(())
+    };
+    let result = catch_unwind(AssertUnwindSafe(|| backend.run(&job.task, &mut on_text)));
+    metrics.in_flight.decrement(1.0);
+    shared.set_running(None);
+    let result = match result {
+        Ok(Ok(completion)) => {
+            metrics
+                .generated_tokens
+                .increment(completion.generation.usage.completion_tokens as u64);
+            match (completion.generation.finish_reason, job.stop_reason(Instant::now())) {
+                (FinishReason::Cancelled, reason) => {
+                    Err(cancelled(reason.unwrap_or(CancelReason::Requested)))
+                }
+                _ => Ok(completion),
+            }
+        }
+        Ok(Err(e)) => Err(EngineError::Backend(e)),
+        Err(payload) => {
+            let message = panic_message(&*payload);
+            tracing::error!(panic = %message, "a request panicked in the model worker; contained");
+            Err(EngineError::Panicked(message))
+        }
+    };
+    finish(shared, &job, result, started);
+}
+
+fn cancelled(reason: CancelReason) -> EngineError {
+    match reason {
+        CancelReason::Deadline => EngineError::DeadlineExceeded,
+        other => EngineError::Cancelled(other),
+    }
+}
+
+/// Records the outcome and sends the final event.
+fn finish(shared: &Shared, job: &Job, result: Result<Completion, EngineError>, started: Instant) {
+    let metrics = &shared.metrics;
+    let outcome = match &result {
+        Ok(_) => Outcome::Ok,
+        Err(EngineError::Cancelled(reason)) => {
+            metrics.cancelled(*reason);
+            Outcome::Cancelled
+        }
+        Err(EngineError::DeadlineExceeded) => {
+            metrics.cancelled(CancelReason::Deadline);
+            Outcome::Cancelled
+        }
+        Err(EngineError::Panicked(_)) => Outcome::Panicked,
+        Err(e) if e.is_client_error() => Outcome::ClientError,
+        Err(_) => Outcome::ServerError,
+    };
+    metrics.outcome(outcome);
+    let now = Instant::now();
+    metrics
+        .job_duration
+        .record((now - job.submitted_at).as_secs_f64());
+    shared.record_service_time(now - started);
+    match &result {
+        Ok(c) => tracing::info!(
+            tokens = c.generation.usage.completion_tokens,
+            ms = (now - started).as_secs_f64() * 1e3,
+            "done"
+        ),
+        Err(e) => tracing::info!(error = %e, "failed"),
+    }
+    // The caller may be gone already; nothing to do then.
+    let _ = job.events.send(Event::Done(result));
+}
+
+fn panic_message(payload: &(dyn Any + Send)) -> String {
+    if let Some(s) = payload.downcast_ref::<&str>() {
+        s.to_string()
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "a non-string panic payload".into()
+    }
+}
+
+impl Shared {
+    fn load_failed(&self, message: String) {
+        tracing::error!(error = %message, "the model failed to load");
+        self.set_state(EngineState::Failed(message));
+        self.queue.close();
+    }
+
+    fn loaded(&self, model: String) {
+        tracing::info!(%model, "model loaded; serving");
+        self.set_model(model);
+        self.set_state(EngineState::Ready);
+    }
+}
