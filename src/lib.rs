@@ -14,6 +14,7 @@ pub mod model;
 pub mod pipeline;
 pub mod plan;
 pub mod prompt;
+pub mod server;
 pub mod tensor_util;
 pub mod vision;
 pub mod weights;

@@ -79,7 +79,11 @@ pub enum AudioError {
         max_hz: u32,
     },
     #[error("{origin}: {channels} channels (at most {max} accepted)")]
-    Channels { origin: String, channels: u16, max: u16 },
+    Channels {
+        origin: String,
+        channels: u16,
+        max: u16,
+    },
     #[error("{origin}: {duration_s:.1} s of audio exceeds the limit of {max_s:.1} s")]
     TooLong {
         origin: String,

@@ -61,7 +61,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         print!("{}", markdown_table(&[(&args.name, &report)]));
         for p in &report.problems {
             let line = p.line.map_or(String::new(), |l| format!(":{l}"));
-            let token = p.token.as_deref().map_or(String::new(), |t| format!(" [{t}]"));
+            let token = p
+                .token
+                .as_deref()
+                .map_or(String::new(), |t| format!(" [{t}]"));
             eprintln!("{}{line}{token}: {}", p.file, p.message);
         }
     }
@@ -136,7 +139,13 @@ fn from_server(url: &str, dataset: &Path, args: &EvalArgs) -> anyhow::Result<Eva
         }
     }
     // A failed sample is reported once, as the server problem, not again as "no prediction".
-    let mut report = evaluate(&predictions, &truths, args.convention, (&name, &name), problems);
+    let mut report = evaluate(
+        &predictions,
+        &truths,
+        args.convention,
+        (&name, &name),
+        problems,
+    );
     let failed: Vec<&str> = results
         .iter()
         .filter(|r| r.error.is_some())

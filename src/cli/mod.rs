@@ -3,6 +3,7 @@
 mod common;
 mod generate;
 mod inspect;
+mod serve;
 
 use clap::{Parser, Subcommand};
 
@@ -15,7 +16,11 @@ pub mod modulate;
 pub mod plot;
 
 #[derive(Debug, Parser)]
-#[command(name = "echovla", version, about = "Inference server for a user-aware driving VLA")]
+#[command(
+    name = "echovla",
+    version,
+    about = "Inference server for a user-aware driving VLA"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -37,6 +42,8 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Bird's-eye-view plot of predicted vs. ground-truth trajectories (speed as colour).
     Plot(plot::PlotArgs),
+    /// HTTP server: /v1/plan, OpenAI-compatible /v1/chat/completions, /metrics.
+    Serve(serve::ServeArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -48,5 +55,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Modulate(args) => modulate::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Plot(args) => plot::run(args),
+        Command::Serve(args) => serve::run(args),
     }
 }

@@ -34,19 +34,23 @@ impl MetricsRegistry {
     }
 
     pub fn counter(&self, name: &'static str, labels: &[(&'static str, &str)]) -> Counter {
-        self.recorder.register_counter(&Self::key(name, labels), &METADATA)
+        self.recorder
+            .register_counter(&Self::key(name, labels), &METADATA)
     }
 
     pub fn gauge(&self, name: &'static str, labels: &[(&'static str, &str)]) -> Gauge {
-        self.recorder.register_gauge(&Self::key(name, labels), &METADATA)
+        self.recorder
+            .register_gauge(&Self::key(name, labels), &METADATA)
     }
 
     pub fn histogram(&self, name: &'static str, labels: &[(&'static str, &str)]) -> Histogram {
-        self.recorder.register_histogram(&Self::key(name, labels), &METADATA)
+        self.recorder
+            .register_histogram(&Self::key(name, labels), &METADATA)
     }
 
     pub fn describe_counter(&self, name: &'static str, unit: Option<Unit>, help: &'static str) {
-        self.recorder.describe_counter(name.into(), unit, help.into());
+        self.recorder
+            .describe_counter(name.into(), unit, help.into());
     }
 
     pub fn describe_gauge(&self, name: &'static str, unit: Option<Unit>, help: &'static str) {
@@ -54,7 +58,8 @@ impl MetricsRegistry {
     }
 
     pub fn describe_histogram(&self, name: &'static str, unit: Option<Unit>, help: &'static str) {
-        self.recorder.describe_histogram(name.into(), unit, help.into());
+        self.recorder
+            .describe_histogram(name.into(), unit, help.into());
     }
 }
 
@@ -112,14 +117,34 @@ pub struct EngineMetrics {
 impl EngineMetrics {
     pub fn new(registry: &MetricsRegistry) -> Self {
         let r = registry;
-        r.describe_gauge(QUEUE_DEPTH, None, "Requests waiting in the admission queue.");
+        r.describe_gauge(
+            QUEUE_DEPTH,
+            None,
+            "Requests waiting in the admission queue.",
+        );
         r.describe_gauge(IN_FLIGHT, None, "Requests the model worker is running now.");
         r.describe_counter(CANCELLATIONS, None, "Requests stopped early, by reason.");
-        r.describe_counter(GENERATED_TOKENS, None, "Tokens generated, cancelled requests included.");
+        r.describe_counter(
+            GENERATED_TOKENS,
+            None,
+            "Tokens generated, cancelled requests included.",
+        );
         r.describe_counter(JOBS, None, "Requests that reached the engine, by outcome.");
-        r.describe_histogram(TTFT, Some(Unit::Seconds), "Submission to first generated token.");
-        r.describe_histogram(QUEUE_WAIT, Some(Unit::Seconds), "Time spent in the admission queue.");
-        r.describe_histogram(JOB_DURATION, Some(Unit::Seconds), "Submission to the end of the job.");
+        r.describe_histogram(
+            TTFT,
+            Some(Unit::Seconds),
+            "Submission to first generated token.",
+        );
+        r.describe_histogram(
+            QUEUE_WAIT,
+            Some(Unit::Seconds),
+            "Time spent in the admission queue.",
+        );
+        r.describe_histogram(
+            JOB_DURATION,
+            Some(Unit::Seconds),
+            "Submission to the end of the job.",
+        );
         // Register every labelled series at zero so that scrapers see them before the first event.
         for reason in CancelReason::ALL {
             let _ = r.counter(CANCELLATIONS, &[("reason", reason.as_str())]);

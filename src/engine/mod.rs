@@ -103,12 +103,13 @@ impl Engine {
         B: Backend,
         F: FnOnce() -> Result<B, String> + Send + 'static,
     {
+        let metrics = EngineMetrics::new(registry);
         let shared = Arc::new(Shared {
-            queue: AdmissionQueue::new(config.queue_capacity.max(1)),
+            queue: AdmissionQueue::new(config.queue_capacity.max(1), metrics.queue_depth.clone()),
             state: RwLock::new(EngineState::Loading),
             model: RwLock::new(None),
             running: Mutex::new(None),
-            metrics: EngineMetrics::new(registry),
+            metrics,
             service_ms_avg: AtomicU64::new(0),
         });
         let worker_shared = shared.clone();
@@ -118,7 +119,9 @@ impl Engine {
         let worker = match worker {
             Ok(handle) => Some(handle),
             Err(e) => {
-                shared.set_state(EngineState::Failed(format!("cannot start the model thread: {e}")));
+                shared.set_state(EngineState::Failed(format!(
+                    "cannot start the model thread: {e}"
+                )));
                 None
             }
         };
@@ -168,10 +171,7 @@ impl Engine {
             submitted_at: Instant::now(),
         };
         match self.shared.queue.try_push(job) {
-            Ok(depth) => {
-                self.shared.metrics.queue_depth.set(depth as f64);
-                Ok(JobHandle::new(submission.id, rx, cancel))
-            }
+            Ok(_) => Ok(JobHandle::new(submission.id, rx, cancel)),
             Err(PushError::Full(_)) => Err(EngineError::QueueFull {
                 capacity: self.shared.queue.capacity(),
                 retry_after_s: self.retry_after_s(),
@@ -196,7 +196,12 @@ impl Engine {
     /// Cancels the running job and everything queued.
     pub fn cancel_all(&self, reason: CancelReason) {
         self.shared.queue.for_each(|job| job.cancel.cancel(reason));
-        if let Some(token) = &*self.shared.running.lock().unwrap_or_else(|p| p.into_inner()) {
+        if let Some(token) = &*self
+            .shared
+            .running
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+        {
             token.cancel(reason);
         }
     }

@@ -60,7 +60,10 @@ fn plan_conversation(req: &PlanRequest) -> Conversation {
     if let Some(audio) = &req.audio {
         parts.push(Part::Audio(MediaInput::Audio(audio.clone())));
     }
-    let prompt = req.prompt.clone().unwrap_or_else(|| DEFAULT_PLAN_PROMPT.to_string());
+    let prompt = req
+        .prompt
+        .clone()
+        .unwrap_or_else(|| DEFAULT_PLAN_PROMPT.to_string());
     parts.push(Part::Text(prompt));
     conversation.push(Message {
         role: "user".into(),

@@ -2,10 +2,12 @@
 //!
 //! A full queue refuses at once (the caller answers 429) instead of making clients wait unboundedly;
 //! the worker blocks on a condition variable. `pop_batch` is the seam for batching: today the worker
-//! takes one job at a time.
+//! takes one job at a time. The depth gauge is updated under the lock, so it never shows a stale value.
 
 use std::collections::VecDeque;
 use std::sync::{Condvar, Mutex, MutexGuard};
+
+use metrics::Gauge;
 
 struct State<T> {
     items: VecDeque<T>,
@@ -16,6 +18,7 @@ pub(crate) struct AdmissionQueue<T> {
     state: Mutex<State<T>>,
     ready: Condvar,
     capacity: usize,
+    depth: Gauge,
 }
 
 /// Why a push was refused; the item comes back to the caller.
@@ -26,7 +29,7 @@ pub(crate) enum PushError<T> {
 }
 
 impl<T> AdmissionQueue<T> {
-    pub fn new(capacity: usize) -> Self {
+    pub fn new(capacity: usize, depth: Gauge) -> Self {
         Self {
             state: Mutex::new(State {
                 items: VecDeque::new(),
@@ -34,6 +37,7 @@ impl<T> AdmissionQueue<T> {
             }),
             ready: Condvar::new(),
             capacity,
+            depth,
         }
     }
 
@@ -58,6 +62,7 @@ impl<T> AdmissionQueue<T> {
         }
         state.items.push_back(item);
         let depth = state.items.len();
+        self.depth.set(depth as f64);
         drop(state);
         self.ready.notify_one();
         Ok(depth)
@@ -69,7 +74,9 @@ impl<T> AdmissionQueue<T> {
         loop {
             if !state.items.is_empty() {
                 let n = max.max(1).min(state.items.len());
-                return Some(state.items.drain(..n).collect());
+                let batch = state.items.drain(..n).collect();
+                self.depth.set(state.items.len() as f64);
+                return Some(batch);
             }
             if state.closed {
                 return None;
@@ -102,7 +109,7 @@ mod tests {
 
     #[test]
     fn refuses_beyond_capacity_and_after_close() {
-        let q = AdmissionQueue::new(2);
+        let q = AdmissionQueue::new(2, Gauge::noop());
         assert_eq!(q.try_push(1).ok(), Some(1));
         assert_eq!(q.try_push(2).ok(), Some(2));
         assert!(matches!(q.try_push(3), Err(PushError::Full(3))));
@@ -117,7 +124,7 @@ mod tests {
 
     #[test]
     fn pop_waits_for_a_push() {
-        let q = Arc::new(AdmissionQueue::new(4));
+        let q = Arc::new(AdmissionQueue::new(4, Gauge::noop()));
         let q2 = q.clone();
         let t = std::thread::spawn(move || q2.pop_batch(1));
         std::thread::sleep(std::time::Duration::from_millis(50));
@@ -127,7 +134,7 @@ mod tests {
 
     #[test]
     fn close_wakes_a_waiting_worker() {
-        let q: Arc<AdmissionQueue<u8>> = Arc::new(AdmissionQueue::new(1));
+        let q: Arc<AdmissionQueue<u8>> = Arc::new(AdmissionQueue::new(1, Gauge::noop()));
         let q2 = q.clone();
         let t = std::thread::spawn(move || q2.pop_batch(1));
         std::thread::sleep(std::time::Duration::from_millis(50));

@@ -90,7 +90,11 @@ pub struct JobHandle {
 }
 
 impl JobHandle {
-    pub(crate) fn new(id: String, events: mpsc::UnboundedReceiver<Event>, cancel: CancelToken) -> Self {
+    pub(crate) fn new(
+        id: String,
+        events: mpsc::UnboundedReceiver<Event>,
+        cancel: CancelToken,
+    ) -> Self {
         Self {
             id,
             events,

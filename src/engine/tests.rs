@@ -161,19 +161,42 @@ async fn a_full_queue_refuses_with_a_retry_hint() {
 #[tokio::test]
 async fn a_panic_is_contained_and_the_next_request_served() {
     let s = setup(4, 2, 0);
-    match s.engine.submit(chat("panic")).expect("admitted").finish().await {
+    match s
+        .engine
+        .submit(chat("panic"))
+        .expect("admitted")
+        .finish()
+        .await
+    {
         Err(EngineError::Panicked(message)) => assert!(message.contains("scripted panic")),
         other => panic!("expected Panicked, got {other:?}"),
     }
-    let ok = s.engine.submit(chat("after")).expect("admitted").finish().await;
+    let ok = s
+        .engine
+        .submit(chat("after"))
+        .expect("admitted")
+        .finish()
+        .await;
     assert_eq!(ok.expect("served").generation.text, "t0 t1 ");
-    match s.engine.submit(chat("bad")).expect("admitted").finish().await {
+    match s
+        .engine
+        .submit(chat("bad"))
+        .expect("admitted")
+        .finish()
+        .await
+    {
         Err(e) => assert!(e.is_client_error(), "{e}"),
         Ok(_) => panic!("expected a client error"),
     }
     let text = s.prometheus.render();
-    assert_eq!(metric(&text, "echovla_jobs_total{outcome=\"panicked\"}"), 1.0);
-    assert_eq!(metric(&text, "echovla_jobs_total{outcome=\"client_error\"}"), 1.0);
+    assert_eq!(
+        metric(&text, "echovla_jobs_total{outcome=\"panicked\"}"),
+        1.0
+    );
+    assert_eq!(
+        metric(&text, "echovla_jobs_total{outcome=\"client_error\"}"),
+        1.0
+    );
 }
 
 #[tokio::test]
@@ -183,12 +206,23 @@ async fn dropping_the_handle_stops_generation() {
     while !matches!(job.next().await, Some(Event::Token(_))) {}
     drop(job);
     // The next job runs only after the first one stopped.
-    let next = s.engine.submit(chat("short")).expect("admitted").finish().await;
+    let next = s
+        .engine
+        .submit(chat("short"))
+        .expect("admitted")
+        .finish()
+        .await;
     assert!(next.is_ok());
     let produced = s.produced.load(Ordering::SeqCst);
-    assert!(produced < 100, "the first job ran on after its client left: {produced} tokens");
+    assert!(
+        produced < 100,
+        "the first job ran on after its client left: {produced} tokens"
+    );
     let text = s.prometheus.render();
-    assert_eq!(metric(&text, "echovla_cancellations_total{reason=\"client_gone\"}"), 1.0);
+    assert_eq!(
+        metric(&text, "echovla_cancellations_total{reason=\"client_gone\"}"),
+        1.0
+    );
 }
 
 #[tokio::test]
@@ -196,11 +230,22 @@ async fn a_deadline_stops_a_running_job() {
     let s = setup(4, 1000, 2);
     let mut submission = chat("slow");
     submission.deadline = Some(Instant::now() + Duration::from_millis(50));
-    let result = s.engine.submit(submission).expect("admitted").finish().await;
-    assert!(matches!(result, Err(EngineError::DeadlineExceeded)), "{result:?}");
+    let result = s
+        .engine
+        .submit(submission)
+        .expect("admitted")
+        .finish()
+        .await;
+    assert!(
+        matches!(result, Err(EngineError::DeadlineExceeded)),
+        "{result:?}"
+    );
     assert!(s.produced.load(Ordering::SeqCst) < 200);
     let text = s.prometheus.render();
-    assert_eq!(metric(&text, "echovla_cancellations_total{reason=\"deadline\"}"), 1.0);
+    assert_eq!(
+        metric(&text, "echovla_cancellations_total{reason=\"deadline\"}"),
+        1.0
+    );
 }
 
 #[tokio::test]
@@ -215,7 +260,10 @@ async fn explicit_cancel_and_shutdown() {
         Err(EngineError::Cancelled(CancelReason::Requested))
     ));
     s.engine.begin_drain();
-    assert!(matches!(s.engine.submit(chat("late")), Err(EngineError::ShuttingDown)));
+    assert!(matches!(
+        s.engine.submit(chat("late")),
+        Err(EngineError::ShuttingDown)
+    ));
     s.engine.cancel_all(CancelReason::Shutdown);
     assert!(matches!(
         second.finish().await,
@@ -232,9 +280,18 @@ async fn loading_and_failed_loads_refuse_work() {
         let _ = rx.recv();
         Err::<Scripted, _>("no weights here".to_string())
     });
-    assert!(matches!(engine.submit(chat("x")), Err(EngineError::Loading)));
+    assert!(matches!(
+        engine.submit(chat("x")),
+        Err(EngineError::Loading)
+    ));
     let _ = tx.send(());
     assert!(engine.wait_stopped(Duration::from_secs(5)));
-    assert_eq!(engine.state(), EngineState::Failed("no weights here".into()));
-    assert!(matches!(engine.submit(chat("x")), Err(EngineError::LoadFailed(_))));
+    assert_eq!(
+        engine.state(),
+        EngineState::Failed("no weights here".into())
+    );
+    assert!(matches!(
+        engine.submit(chat("x")),
+        Err(EngineError::LoadFailed(_))
+    ));
 }

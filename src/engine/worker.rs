@@ -21,11 +21,12 @@ pub(crate) fn run<B: Backend>(shared: Arc<Shared>, load: impl FnOnce() -> Result
     let mut backend = match catch_unwind(AssertUnwindSafe(load)) {
         Ok(Ok(backend)) => backend,
         Ok(Err(message)) => return shared.load_failed(message),
-        Err(payload) => return shared.load_failed(format!("panicked: {}", panic_message(&*payload))),
+        Err(payload) => {
+            return shared.load_failed(format!("panicked: {}", panic_message(&*payload)))
+        }
     };
     shared.loaded(backend.model_name());
     while let Some(jobs) = shared.queue.pop_batch(1) {
-        shared.metrics.queue_depth.set(shared.queue.len() as f64);
         for job in jobs {
             run_job(&shared, &mut backend, job);
         }
@@ -72,7 +73,10 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
             metrics
                 .generated_tokens
                 .increment(completion.generation.usage.completion_tokens as u64);
-            match (completion.generation.finish_reason, job.stop_reason(Instant::now())) {
+            match (
+                completion.generation.finish_reason,
+                job.stop_reason(Instant::now()),
+            ) {
                 (FinishReason::Cancelled, reason) => {
                     Err(cancelled(reason.unwrap_or(CancelReason::Requested)))
                 }

@@ -1,0 +1,148 @@
+//! `echovla serve`: the HTTP server on a checkpoint (or the built-in demo model).
+
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Args;
+
+use super::common::ModelArgs;
+use crate::engine::{EngineConfig, PipelineBackend};
+use crate::pipeline::Pipeline;
+use crate::plan::{Frame, PlanParser};
+use crate::server::{shutdown, Limits, Server, ServerConfig};
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: String,
+    #[arg(long, default_value_t = 8080)]
+    pub port: u16,
+    /// Model id in responses and /v1/models (default: the checkpoint directory's name).
+    #[arg(long)]
+    pub served_model_name: Option<String>,
+    /// Coordinate frame the model writes trajectories in (x_forward_y_left or x_right_y_forward).
+    #[arg(long, default_value = "x_forward_y_left")]
+    pub trajectory_frame: Frame,
+    /// Seconds between the model's waypoints.
+    #[arg(long, default_value_t = 0.5)]
+    pub waypoint_spacing_s: f64,
+    /// Requests that may wait for the model; more get 429.
+    #[arg(long, default_value_t = 16)]
+    pub queue_capacity: usize,
+    #[arg(long, default_value_t = 32 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    #[arg(long, default_value_t = 60.0)]
+    pub max_audio_s: f64,
+    /// Largest image or frame, width × height.
+    #[arg(long, default_value_t = 4096 * 4096)]
+    pub max_image_pixels: u64,
+    /// Most frames (or chat images) per request.
+    #[arg(long, default_value_t = 16)]
+    pub max_frames: usize,
+    /// Cap on a request's max_new_tokens / max_tokens.
+    #[arg(long, default_value_t = 1024)]
+    pub max_new_tokens: usize,
+    /// max_new_tokens of requests that name none.
+    #[arg(long, default_value_t = 256)]
+    pub default_max_new_tokens: usize,
+    /// Longest text of one request (prompts, messages), in bytes.
+    #[arg(long, default_value_t = 64 * 1024)]
+    pub max_text_bytes: usize,
+    /// Requests unfinished after this are cancelled (504).
+    #[arg(long, default_value_t = 300.0)]
+    pub request_timeout_s: f64,
+    /// On SIGINT/SIGTERM, in-flight requests may finish for this long before they are cancelled.
+    #[arg(long, default_value_t = 30.0)]
+    pub drain_timeout_s: f64,
+    /// Log lines as JSON objects instead of text.
+    #[arg(long)]
+    pub log_json: bool,
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    init_tracing(args.log_json);
+    let parser = PlanParser::new(args.trajectory_frame, args.waypoint_spacing_s)
+        .map_err(|e| anyhow::anyhow!("--waypoint-spacing-s: {e}"))?;
+    let config = ServerConfig {
+        limits: Limits {
+            max_body_bytes: args.max_body_bytes,
+            max_audio_s: positive("--max-audio-s", args.max_audio_s)?,
+            max_image_pixels: args.max_image_pixels,
+            max_frames: args.max_frames,
+            max_new_tokens: args.max_new_tokens,
+            default_max_new_tokens: args.default_max_new_tokens,
+            max_text_bytes: args.max_text_bytes,
+            request_timeout: Duration::from_secs_f64(positive(
+                "--request-timeout-s",
+                args.request_timeout_s,
+            )?),
+        },
+        engine: EngineConfig {
+            queue_capacity: args.queue_capacity.max(1),
+        },
+        drain_timeout: Duration::from_secs_f64(positive(
+            "--drain-timeout-s",
+            args.drain_timeout_s,
+        )?),
+        served_model_name: args.served_model_name.clone(),
+    };
+    let device = args.model.device()?;
+    let load_options = args.model.load_options()?;
+    let model = args.model.model.clone();
+    let load = move || {
+        let pipeline = match &model {
+            Some(model) => Pipeline::load(model, &device, &load_options),
+            // TODO(lead): `None => Pipeline::demo()` once the built-in demo model lands.
+            None => {
+                return Err(
+                    "no --model given, and this build has no built-in demo model yet".to_string(),
+                )
+            }
+        };
+        pipeline
+            .map(|p| PipelineBackend::new(p, parser))
+            .map_err(|e| e.to_string())
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    runtime.block_on(async move {
+        let addr = format!("{}:{}", args.host, args.port);
+        let listener = tokio::net::TcpListener::bind(&addr)
+            .await
+            .with_context(|| format!("cannot listen on {addr}"))?;
+        tracing::info!(%addr, "listening; loading the model");
+        let server = Server::new(config, load);
+        server
+            .serve(listener, shutdown::signal())
+            .await
+            .context("server error")
+    })
+}
+
+fn positive(flag: &str, v: f64) -> anyhow::Result<f64> {
+    anyhow::ensure!(
+        v.is_finite() && v > 0.0,
+        "{flag} must be a positive number, got {v}"
+    );
+    Ok(v)
+}
+
+fn init_tracing(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=info"));
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(ansi)
+        .with_writer(std::io::stderr);
+    // A second initialisation (never in the CLI) would only mean logs already go somewhere.
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
+}

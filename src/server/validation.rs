@@ -1,0 +1,321 @@
+//! Turns what a client sent into a task the engine can run: every limit is checked here, before the
+//! queue, so that a refusal costs no model time.
+
+use std::time::{Duration, Instant};
+
+use serde::Deserialize;
+
+use super::error::ApiError;
+use super::limits::Limits;
+use super::media::{check_image, decode_audio};
+use crate::generate::SamplingParams;
+use crate::pipeline::request::{PlanRequest, RequestOptions};
+use crate::pipeline::GenerateOptions;
+
+/// Generation options as a client writes them (`/v1/plan`'s `options`; chat maps its fields here).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptionsJson {
+    pub max_new_tokens: Option<usize>,
+    pub temperature: Option<f64>,
+    pub top_k: Option<usize>,
+    pub top_p: Option<f64>,
+    pub repetition_penalty: Option<f32>,
+    pub seed: Option<u64>,
+    pub ignore_eos: Option<bool>,
+    /// Enforce the canonical CoT format on the token stream.
+    pub constrain_cot: Option<bool>,
+    pub min_pixels: Option<usize>,
+    pub max_pixels: Option<usize>,
+    /// Frame rate of `frame` parts (plan requests only).
+    pub fps: Option<f64>,
+    /// Give up after this many seconds (at most the server's limit).
+    pub timeout_s: Option<f64>,
+}
+
+/// Validated options plus the request's deadline.
+#[derive(Debug, Clone)]
+pub struct Checked {
+    pub options: RequestOptions,
+    pub deadline: Instant,
+}
+
+pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, ApiError> {
+    let max_new_tokens = opts
+        .max_new_tokens
+        .unwrap_or(limits.default_max_new_tokens.min(limits.max_new_tokens));
+    if max_new_tokens == 0 || max_new_tokens > limits.max_new_tokens {
+        return Err(ApiError::unprocessable(format!(
+            "max_new_tokens must be in 1..={}, got {max_new_tokens}",
+            limits.max_new_tokens
+        )));
+    }
+    let sampling = SamplingParams {
+        temperature: opts.temperature.unwrap_or(0.0),
+        top_k: opts.top_k,
+        top_p: opts.top_p,
+        repetition_penalty: opts.repetition_penalty.unwrap_or(1.0),
+        seed: opts.seed.unwrap_or(0),
+    };
+    sampling.validate().map_err(ApiError::unprocessable)?;
+    for (name, v) in [
+        ("min_pixels", opts.min_pixels),
+        ("max_pixels", opts.max_pixels),
+    ] {
+        if v == Some(0) {
+            return Err(ApiError::unprocessable(format!("{name} must be > 0")));
+        }
+    }
+    if let (Some(lo), Some(hi)) = (opts.min_pixels, opts.max_pixels) {
+        if lo > hi {
+            return Err(ApiError::unprocessable(format!(
+                "min_pixels {lo} exceeds max_pixels {hi}"
+            )));
+        }
+    }
+    if let Some(fps) = opts.fps {
+        if !(fps.is_finite() && fps > 0.0) {
+            return Err(ApiError::unprocessable(format!(
+                "fps must be > 0, got {fps}"
+            )));
+        }
+    }
+    let timeout = match opts.timeout_s {
+        None => limits.request_timeout,
+        Some(s) if s.is_finite() && s > 0.0 => {
+            Duration::from_secs_f64(s).min(limits.request_timeout)
+        }
+        Some(s) => {
+            return Err(ApiError::unprocessable(format!(
+                "timeout_s must be > 0, got {s}"
+            )))
+        }
+    };
+    Ok(Checked {
+        options: RequestOptions {
+            generate: GenerateOptions {
+                max_new_tokens,
+                ignore_eos: opts.ignore_eos.unwrap_or(false),
+                sampling,
+            },
+            constrain_cot: opts.constrain_cot.unwrap_or(false),
+            min_pixels: opts.min_pixels,
+            max_pixels: opts.max_pixels,
+        },
+        deadline: Instant::now() + timeout,
+    })
+}
+
+/// A piece of request media before checking: where it came from and its bytes.
+#[derive(Debug, Clone)]
+pub struct RawMedia {
+    pub origin: String,
+    pub bytes: Vec<u8>,
+}
+
+/// A `/v1/plan` request as parsed from multipart or JSON.
+#[derive(Debug, Clone, Default)]
+pub struct RawPlan {
+    pub image: Option<RawMedia>,
+    pub frames: Vec<RawMedia>,
+    pub audio: Option<RawMedia>,
+    pub prompt: Option<String>,
+    pub system: Option<String>,
+    pub options: OptionsJson,
+}
+
+/// Checks a plan request; decodes its audio. CPU work: call it off the async threads.
+pub fn check_plan(raw: RawPlan, limits: &Limits) -> Result<(PlanRequest, Instant), ApiError> {
+    let checked = check_options(&raw.options, limits)?;
+    if raw.image.is_some() && !raw.frames.is_empty() {
+        return Err(ApiError::invalid(
+            "give either `image` or `frame` parts, not both",
+        ));
+    }
+    if raw.frames.len() > limits.max_frames {
+        return Err(ApiError::too_large(format!(
+            "{} frames exceed the limit of {}",
+            raw.frames.len(),
+            limits.max_frames
+        )));
+    }
+    if raw.options.fps.is_some() && raw.frames.is_empty() {
+        return Err(ApiError::unprocessable(
+            "options.fps applies to `frame` parts only",
+        ));
+    }
+    check_text(limits, [raw.prompt.as_deref(), raw.system.as_deref()])?;
+    if raw.prompt.as_deref().is_some_and(|p| p.trim().is_empty()) {
+        return Err(ApiError::unprocessable("prompt is empty"));
+    }
+    let image = raw
+        .image
+        .map(|m| check_image(&m.origin, m.bytes, limits))
+        .transpose()?;
+    let frames = raw
+        .frames
+        .into_iter()
+        .map(|m| check_image(&m.origin, m.bytes, limits))
+        .collect::<Result<Vec<_>, _>>()?;
+    let audio = raw
+        .audio
+        .map(|m| decode_audio(&m.origin, &m.bytes, limits))
+        .transpose()?;
+    let request = PlanRequest {
+        image,
+        frames,
+        fps: raw.options.fps,
+        audio,
+        prompt: raw.prompt,
+        system: raw.system,
+        order: None,
+        options: checked.options,
+    };
+    Ok((request, checked.deadline))
+}
+
+/// The text of one request, all parts together, against `max_text_bytes`.
+pub fn check_text<'a>(
+    limits: &Limits,
+    texts: impl IntoIterator<Item = Option<&'a str>>,
+) -> Result<(), ApiError> {
+    let total: usize = texts.into_iter().flatten().map(str::len).sum();
+    if total > limits.max_text_bytes {
+        return Err(ApiError::too_large(format!(
+            "{total} bytes of text exceed the limit of {}",
+            limits.max_text_bytes
+        )));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::server::error::ErrorKind;
+
+    fn kind(r: Result<Checked, ApiError>) -> Option<ErrorKind> {
+        r.err().map(|e| e.kind)
+    }
+
+    #[test]
+    fn defaults_and_caps() {
+        let limits = Limits::default();
+        let ok = check_options(&OptionsJson::default(), &limits).expect("defaults are valid");
+        assert_eq!(
+            ok.options.generate.max_new_tokens,
+            limits.default_max_new_tokens
+        );
+        assert!(ok.options.generate.sampling.is_greedy());
+        let over = OptionsJson {
+            max_new_tokens: Some(limits.max_new_tokens + 1),
+            ..Default::default()
+        };
+        assert_eq!(
+            kind(check_options(&over, &limits)),
+            Some(ErrorKind::Unprocessable)
+        );
+        let zero = OptionsJson {
+            max_new_tokens: Some(0),
+            ..Default::default()
+        };
+        assert_eq!(
+            kind(check_options(&zero, &limits)),
+            Some(ErrorKind::Unprocessable)
+        );
+    }
+
+    #[test]
+    fn sampling_and_timeouts_are_range_checked() {
+        let limits = Limits::default();
+        for bad in [
+            OptionsJson {
+                temperature: Some(-1.0),
+                ..Default::default()
+            },
+            OptionsJson {
+                top_p: Some(1.5),
+                ..Default::default()
+            },
+            OptionsJson {
+                top_k: Some(0),
+                ..Default::default()
+            },
+            OptionsJson {
+                timeout_s: Some(0.0),
+                ..Default::default()
+            },
+            OptionsJson {
+                fps: Some(-2.0),
+                ..Default::default()
+            },
+            OptionsJson {
+                min_pixels: Some(10),
+                max_pixels: Some(5),
+                ..Default::default()
+            },
+        ] {
+            assert_eq!(
+                kind(check_options(&bad, &limits)),
+                Some(ErrorKind::Unprocessable),
+                "{bad:?}"
+            );
+        }
+        let short = OptionsJson {
+            timeout_s: Some(1e9),
+            ..Default::default()
+        };
+        let d = check_options(&short, &limits).expect("valid").deadline;
+        assert!(d <= Instant::now() + limits.request_timeout);
+    }
+
+    #[test]
+    fn unknown_option_fields_are_refused() {
+        let e = serde_json::from_str::<OptionsJson>(r#"{"max_new_tokens": 4, "temprature": 1}"#);
+        assert!(e.is_err_and(|e| e.to_string().contains("unknown field `temprature`")));
+    }
+
+    #[test]
+    fn plan_requests_check_frames_and_text() {
+        let limits = Limits {
+            max_frames: 1,
+            max_text_bytes: 8,
+            ..Limits::default()
+        };
+        let frame = RawMedia {
+            origin: "frame[0]".into(),
+            bytes: vec![1, 2, 3],
+        };
+        let two = RawPlan {
+            frames: vec![frame.clone(), frame.clone()],
+            ..Default::default()
+        };
+        assert_eq!(
+            check_plan(two, &limits).err().map(|e| e.kind),
+            Some(ErrorKind::PayloadTooLarge)
+        );
+        let both = RawPlan {
+            image: Some(frame.clone()),
+            frames: vec![frame],
+            ..Default::default()
+        };
+        assert_eq!(
+            check_plan(both, &limits).err().map(|e| e.kind),
+            Some(ErrorKind::InvalidRequest)
+        );
+        let long = RawPlan {
+            prompt: Some("nine bytes".into()),
+            ..Default::default()
+        };
+        assert_eq!(
+            check_plan(long, &limits).err().map(|e| e.kind),
+            Some(ErrorKind::PayloadTooLarge)
+        );
+        let text = RawPlan {
+            prompt: Some("go".into()),
+            ..Default::default()
+        };
+        let (req, _) = check_plan(text, &limits).expect("a text-only plan is valid");
+        assert_eq!(req.prompt.as_deref(), Some("go"));
+    }
+}
