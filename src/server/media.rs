@@ -115,9 +115,8 @@ fn audio_error(e: AudioError) -> ApiError {
     let message = e.to_string();
     match e {
         AudioError::TooLong { .. } => ApiError::too_large(message),
-        AudioError::UnsupportedFormat { .. } | AudioError::NotWav { .. } => {
-            ApiError::unsupported(message)
-        }
+        // Compressed or exotic WAV encodings; a RIFF file that fails to parse is corrupt instead.
+        AudioError::UnsupportedFormat { .. } => ApiError::unsupported(message),
         _ => ApiError::unprocessable(message),
     }
 }
