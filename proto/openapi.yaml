@@ -1,0 +1,581 @@
+openapi: 3.1.0
+info:
+  title: echovla HTTP API
+  version: 0.1.0
+  summary: Driving plans from a camera image and a spoken command, on a Qwen2.5-Omni-based VLA.
+  description: |
+    Every error is a JSON `Error` body. Status codes: 400 malformed request (syntax, encoding,
+    unknown or missing fields), 413 a limit exceeded (body, audio duration, image pixels, frames,
+    text), 415 wrong Content-Type or unsupported media format, 422 well-formed but unusable (corrupt
+    media, options out of range), 429 queue full (with `Retry-After`), 503 model loading, failed or
+    server draining, 504 the request's deadline passed, 500 only for the server's own faults.
+    Every response carries `x-request-id` (the client's, if it sent one).
+
+    Streaming responses are Server-Sent Events. An operation's `x-sse-events` maps each SSE event
+    name (`message` when the event has no name) to the schema of its `data`; `x-sse-terminator` is
+    a literal final `data` line.
+  license:
+    name: Apache-2.0
+    identifier: Apache-2.0
+servers:
+  - url: http://127.0.0.1:8080
+paths:
+  /v1/plan:
+    post:
+      operationId: createPlan
+      summary: Plan a trajectory from a camera image (or frames), a spoken command and optional text.
+      parameters:
+        - name: stream
+          in: query
+          required: false
+          description: Stream token deltas as Server-Sent Events, then the final plan event.
+          schema:
+            type: boolean
+            default: false
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              $ref: '#/components/schemas/PlanMultipart'
+            encoding:
+              options:
+                contentType: application/json
+          application/json:
+            schema:
+              $ref: '#/components/schemas/PlanJsonRequest'
+      responses:
+        '200':
+          description: The generated text and its parsed plan (or, with `stream=true`, an event stream).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/PlanResponse'
+            text/event-stream:
+              schema:
+                type: string
+          x-sse-events:
+            token:
+              $ref: '#/components/schemas/PlanTokenEvent'
+            plan:
+              $ref: '#/components/schemas/PlanResponse'
+            error:
+              $ref: '#/components/schemas/Error'
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '413': { $ref: '#/components/responses/TooLarge' }
+        '415': { $ref: '#/components/responses/UnsupportedMediaType' }
+        '422': { $ref: '#/components/responses/Unprocessable' }
+        '429': { $ref: '#/components/responses/QueueFull' }
+        '500': { $ref: '#/components/responses/Internal' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+        '504': { $ref: '#/components/responses/DeadlineExceeded' }
+  /v1/chat/completions:
+    post:
+      operationId: createChatCompletion
+      summary: OpenAI-compatible chat completions (text, image_url data URLs, input_audio WAV).
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/ChatCompletionRequest'
+      responses:
+        '200':
+          description: A chat completion (or, with `stream` true, chunks ending in `[DONE]`).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ChatCompletion'
+            text/event-stream:
+              schema:
+                type: string
+          x-sse-events:
+            message:
+              oneOf:
+                - $ref: '#/components/schemas/ChatCompletionChunk'
+                - $ref: '#/components/schemas/Error'
+          x-sse-terminator: '[DONE]'
+        '400': { $ref: '#/components/responses/BadRequest' }
+        '404': { $ref: '#/components/responses/NotFound' }
+        '413': { $ref: '#/components/responses/TooLarge' }
+        '415': { $ref: '#/components/responses/UnsupportedMediaType' }
+        '422': { $ref: '#/components/responses/Unprocessable' }
+        '429': { $ref: '#/components/responses/QueueFull' }
+        '500': { $ref: '#/components/responses/Internal' }
+        '503': { $ref: '#/components/responses/Unavailable' }
+        '504': { $ref: '#/components/responses/DeadlineExceeded' }
+  /v1/models:
+    get:
+      operationId: listModels
+      summary: The served model (OpenAI model list).
+      responses:
+        '200':
+          description: The model list.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelList'
+        '503': { $ref: '#/components/responses/Unavailable' }
+  /health:
+    get:
+      operationId: health
+      summary: Liveness; answers while the process runs, also while loading or draining.
+      responses:
+        '200':
+          description: Alive.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+  /ready:
+    get:
+      operationId: ready
+      summary: Readiness; 200 once the model is loaded, 503 while loading, after a failed load, or draining.
+      responses:
+        '200':
+          description: Ready to serve.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Ready'
+        '503': { $ref: '#/components/responses/Unavailable' }
+  /metrics:
+    get:
+      operationId: metrics
+      summary: Prometheus text exposition.
+      description: |
+        Series: `echovla_http_requests_total{route,status,code}`,
+        `echovla_http_request_duration_seconds{route}` (histogram, to the response head),
+        `echovla_time_to_first_token_seconds`, `echovla_queue_wait_seconds`,
+        `echovla_job_duration_seconds` (histograms), `echovla_generated_tokens_total`,
+        `echovla_queue_depth`, `echovla_in_flight` (gauges),
+        `echovla_cancellations_total{reason=client_gone|requested|deadline|shutdown}`,
+        `echovla_jobs_total{outcome=ok|client_error|server_error|cancelled|panicked}`.
+      responses:
+        '200':
+          description: Metrics.
+          content:
+            text/plain:
+              schema:
+                type: string
+components:
+  responses:
+    BadRequest:
+      description: Malformed request (syntax, encoding, unknown or missing fields, bad base64, non-UTF-8 text).
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+    NotFound:
+      description: No such route, or a `model` this server does not serve.
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+    TooLarge:
+      description: The body, audio duration, image pixels, frame count or text length is over its limit.
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+    UnsupportedMediaType:
+      description: Wrong Content-Type, or a media format the server does not read.
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+    Unprocessable:
+      description: Well-formed but unusable (corrupt media, options out of range).
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+    QueueFull:
+      description: The admission queue is full.
+      headers:
+        Retry-After:
+          description: Seconds after which a retry is likely to be admitted.
+          schema:
+            type: integer
+            minimum: 1
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+    Internal:
+      description: The server's own fault (a contained panic, a compute failure); never caused by input alone.
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+    Unavailable:
+      description: The model is loading or failed to load, or the server is draining.
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+    DeadlineExceeded:
+      description: The request's deadline passed before it finished.
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
+  schemas:
+    Error:
+      type: object
+      additionalProperties: false
+      required: [error]
+      properties:
+        error:
+          type: object
+          additionalProperties: false
+          required: [code, message]
+          properties:
+            code:
+              type: string
+              enum: [invalid_request, payload_too_large, unsupported_media_type, unprocessable, not_found,
+                     model_not_found, method_not_allowed, queue_full, loading, model_unavailable,
+                     shutting_down, deadline_exceeded, internal_error]
+            message:
+              type: string
+              minLength: 1
+    Options:
+      type: object
+      additionalProperties: false
+      description: Generation options. Greedy decoding unless `temperature` > 0.
+      properties:
+        max_new_tokens: { type: integer, minimum: 1, description: 'At most the server''s cap (default 1024).' }
+        temperature: { type: number, minimum: 0 }
+        top_k: { type: integer, minimum: 1 }
+        top_p: { type: number, exclusiveMinimum: 0, maximum: 1 }
+        repetition_penalty: { type: number, exclusiveMinimum: 0 }
+        seed: { type: integer, minimum: 0 }
+        ignore_eos: { type: boolean }
+        constrain_cot: { type: boolean, description: Enforce the canonical chain-of-thought format. }
+        min_pixels: { type: integer, minimum: 1 }
+        max_pixels: { type: integer, minimum: 1 }
+        fps: { type: number, exclusiveMinimum: 0, description: Frame rate of `frame` parts. }
+        timeout_s: { type: number, exclusiveMinimum: 0, description: 'At most the server''s request timeout.' }
+    PlanMultipart:
+      type: object
+      additionalProperties: false
+      properties:
+        image:
+          type: string
+          contentMediaType: application/octet-stream
+          description: A JPEG, PNG, WebP or BMP camera image.
+        frame:
+          type: array
+          description: Camera frames, oldest first (instead of `image`); repeat the part.
+          items:
+            type: string
+            contentMediaType: application/octet-stream
+        audio:
+          type: string
+          contentMediaType: audio/wav
+          description: The spoken command as a WAV file.
+        prompt:
+          type: string
+          description: Text of the user turn (UTF-8); the model's default driving prompt when absent.
+        system:
+          type: string
+        options:
+          $ref: '#/components/schemas/Options'
+    PlanJsonRequest:
+      type: object
+      additionalProperties: false
+      properties:
+        image:
+          type: string
+          description: Base64 (or a `data:` URL) of a JPEG, PNG, WebP or BMP image.
+        frames:
+          type: array
+          items: { type: string }
+        audio:
+          type: string
+          description: Base64 of a WAV file.
+        prompt: { type: string }
+        system: { type: string }
+        options: { $ref: '#/components/schemas/Options' }
+    Usage:
+      type: object
+      additionalProperties: false
+      required: [prompt_tokens, completion_tokens, total_tokens]
+      properties:
+        prompt_tokens: { type: integer, minimum: 0 }
+        completion_tokens: { type: integer, minimum: 0 }
+        total_tokens: { type: integer, minimum: 0 }
+    Timings:
+      type: object
+      description: Where the request's time went, in milliseconds (may grow new fields).
+      required: [preprocess_ms, audio_encoder_ms, vision_encoder_ms, prefill_ms, ttft_ms, decode_tokens_per_s, total_ms]
+      properties:
+        preprocess_ms: { type: number, minimum: 0 }
+        audio_encoder_ms: { type: number, minimum: 0 }
+        vision_encoder_ms: { type: number, minimum: 0 }
+        prefill_ms: { type: number, minimum: 0 }
+        ttft_ms: { type: number, minimum: 0 }
+        decode_tokens_per_s: { type: number, minimum: 0 }
+        total_ms: { type: number, minimum: 0 }
+    FinishReason:
+      type: string
+      enum: [stop, length, cancelled]
+    Frame:
+      type: string
+      enum: [x_forward_y_left, x_right_y_forward]
+    Waypoint:
+      type: object
+      additionalProperties: false
+      required: [t, x, 'y']  # quoted: YAML 1.1 readers take a bare y for true
+      properties:
+        t: { type: number, description: Seconds after the current keyframe. }
+        x: { type: number, description: Metres. }
+        y: { type: number, description: Metres. }
+    FeatureRange:
+      type: object
+      required: [min, max]
+      properties:
+        min: { type: number }
+        max: { type: number }
+    ArousalReport:
+      type: object
+      description: The paper's acoustic arousal of the input audio and its features.
+      required: [arousal, rms_energy, f0_hz, voiced_fraction, tempo_bpm, spectral_centroid_hz, duration_s]
+      properties:
+        arousal: { type: number, minimum: 0, maximum: 1 }
+        rms_energy: { type: number, minimum: 0 }
+        f0_hz: { type: number, minimum: 0 }
+        voiced_fraction: { type: number, minimum: 0, maximum: 1 }
+        tempo_bpm: { type: number, minimum: 0 }
+        spectral_centroid_hz: { type: number, minimum: 0 }
+        duration_s: { type: number, minimum: 0 }
+        normalised:
+          type: object
+          properties:
+            rms: { type: number }
+            f0: { type: number }
+            tempo: { type: number }
+            centroid: { type: number }
+        ranges:
+          type: object
+          additionalProperties: { $ref: '#/components/schemas/FeatureRange' }
+    Plan:
+      type: object
+      description: |
+        The chain of thought parsed into fields (shared/COT_FORMAT.md). Either `waypoints` or
+        `error` is set. May grow new fields.
+      required: [reasoning, frame, source_frame, warnings]
+      properties:
+        reasoning: { type: string }
+        audio_analysis: { type: string }
+        emotion: { type: string, enum: [normal, urgent, hesitant] }
+        arousal: { type: number, minimum: 0, maximum: 1 }
+        meta_action: { type: string }
+        waypoints:
+          type: array
+          items: { $ref: '#/components/schemas/Waypoint' }
+        frame: { $ref: '#/components/schemas/Frame' }
+        source_frame: { $ref: '#/components/schemas/Frame' }
+        warnings:
+          type: array
+          items: { type: string }
+        error: { type: string }
+        acoustic_arousal: { $ref: '#/components/schemas/ArousalReport' }
+    PlanResponse:
+      type: object
+      additionalProperties: false
+      required: [id, object, created, model, text, plan, finish_reason, usage, timings]
+      properties:
+        id: { type: string, pattern: '^plan-' }
+        object: { const: plan }
+        created: { type: integer, minimum: 0 }
+        model: { type: string, minLength: 1 }
+        text: { type: string, description: Everything the model generated. }
+        plan: { $ref: '#/components/schemas/Plan' }
+        finish_reason: { $ref: '#/components/schemas/FinishReason' }
+        usage: { $ref: '#/components/schemas/Usage' }
+        timings: { $ref: '#/components/schemas/Timings' }
+    PlanTokenEvent:
+      type: object
+      additionalProperties: false
+      required: [text]
+      properties:
+        text: { type: string, minLength: 1 }
+    ChatCompletionRequest:
+      type: object
+      additionalProperties: false
+      required: [messages]
+      description: |
+        OpenAI's chat-completions request. Parameters the model cannot honour (`n` > 1, `stop`,
+        penalties, logprobs, tools, response formats other than text, audio output) are accepted at
+        their neutral value and refused with 422 otherwise. Extensions: `top_k`,
+        `repetition_penalty`, `ignore_eos`, `constrain_cot`.
+      properties:
+        model: { type: string }
+        messages:
+          type: array
+          minItems: 1
+          items: { $ref: '#/components/schemas/ChatMessage' }
+        stream: { type: [boolean, 'null'] }
+        stream_options:
+          type: [object, 'null']
+          additionalProperties: false
+          properties:
+            include_usage: { type: boolean }
+        max_tokens: { type: [integer, 'null'], minimum: 1 }
+        max_completion_tokens: { type: [integer, 'null'], minimum: 1 }
+        temperature: { type: [number, 'null'], minimum: 0 }
+        top_p: { type: [number, 'null'], exclusiveMinimum: 0, maximum: 1 }
+        seed: { type: [integer, 'null'], minimum: 0 }
+        n: { type: [integer, 'null'], const: 1 }
+        stop: {}
+        presence_penalty: { type: [number, 'null'] }
+        frequency_penalty: { type: [number, 'null'] }
+        logprobs: { type: [boolean, 'null'] }
+        top_logprobs: { type: [integer, 'null'] }
+        logit_bias: { type: [object, 'null'] }
+        response_format: {}
+        tools: { type: [array, 'null'] }
+        tool_choice: {}
+        parallel_tool_calls: { type: [boolean, 'null'] }
+        modalities: { type: [array, 'null'], items: { type: string } }
+        user: { type: [string, 'null'] }
+        metadata: {}
+        store: { type: [boolean, 'null'] }
+        service_tier: { type: [string, 'null'] }
+        top_k: { type: [integer, 'null'], minimum: 1 }
+        repetition_penalty: { type: [number, 'null'], exclusiveMinimum: 0 }
+        ignore_eos: { type: [boolean, 'null'] }
+        constrain_cot: { type: [boolean, 'null'] }
+    ChatMessage:
+      type: object
+      additionalProperties: false
+      required: [role, content]
+      properties:
+        role: { type: string, enum: [system, developer, user, assistant] }
+        name: { type: string }
+        content:
+          oneOf:
+            - type: string
+            - type: array
+              items: { $ref: '#/components/schemas/ContentPart' }
+    ContentPart:
+      oneOf:
+        - type: object
+          additionalProperties: false
+          required: [type, text]
+          properties:
+            type: { const: text }
+            text: { type: string }
+        - type: object
+          additionalProperties: false
+          required: [type, image_url]
+          properties:
+            type: { const: image_url }
+            image_url:
+              type: object
+              additionalProperties: false
+              required: [url]
+              properties:
+                url: { type: string, pattern: '^data:image/[^;]+;base64,', description: 'A data: URL; nothing is fetched.' }
+                detail: { type: string }
+        - type: object
+          additionalProperties: false
+          required: [type, input_audio]
+          properties:
+            type: { const: input_audio }
+            input_audio:
+              type: object
+              additionalProperties: false
+              required: [data, format]
+              properties:
+                data: { type: string, description: Base64 of a WAV file. }
+                format: { const: wav }
+    ChatCompletion:
+      type: object
+      additionalProperties: false
+      required: [id, object, created, model, choices, usage, plan, timings]
+      properties:
+        id: { type: string, pattern: '^chatcmpl-' }
+        object: { const: chat.completion }
+        created: { type: integer, minimum: 0 }
+        model: { type: string, minLength: 1 }
+        choices:
+          type: array
+          minItems: 1
+          maxItems: 1
+          items:
+            type: object
+            additionalProperties: false
+            required: [index, message, finish_reason, logprobs]
+            properties:
+              index: { const: 0 }
+              message:
+                type: object
+                additionalProperties: false
+                required: [role, content]
+                properties:
+                  role: { const: assistant }
+                  content: { type: string }
+              finish_reason: { type: string, enum: [stop, length] }
+              logprobs: { type: 'null' }
+        usage: { $ref: '#/components/schemas/Usage' }
+        plan: { $ref: '#/components/schemas/Plan' }
+        timings: { $ref: '#/components/schemas/Timings' }
+    ChatCompletionChunk:
+      type: object
+      additionalProperties: false
+      description: |
+        The first chunk carries `delta.role`; content chunks `delta.content`; the last choice chunk
+        `finish_reason`, `plan` and `timings`; with `stream_options.include_usage` a final chunk has
+        no choices and the usage.
+      required: [id, object, created, model, choices, usage]
+      properties:
+        id: { type: string, pattern: '^chatcmpl-' }
+        object: { const: chat.completion.chunk }
+        created: { type: integer, minimum: 0 }
+        model: { type: string, minLength: 1 }
+        choices:
+          type: array
+          maxItems: 1
+          items:
+            type: object
+            additionalProperties: false
+            required: [index, delta, finish_reason, logprobs]
+            properties:
+              index: { const: 0 }
+              delta:
+                type: object
+                additionalProperties: false
+                properties:
+                  role: { const: assistant }
+                  content: { type: string }
+              finish_reason: { type: [string, 'null'], enum: [stop, length, null] }
+              logprobs: { type: 'null' }
+        usage:
+          oneOf:
+            - type: 'null'
+            - $ref: '#/components/schemas/Usage'
+        plan: { $ref: '#/components/schemas/Plan' }
+        timings: { $ref: '#/components/schemas/Timings' }
+    ModelList:
+      type: object
+      additionalProperties: false
+      required: [object, data]
+      properties:
+        object: { const: list }
+        data:
+          type: array
+          items:
+            type: object
+            additionalProperties: false
+            required: [id, object, created, owned_by]
+            properties:
+              id: { type: string, minLength: 1 }
+              object: { const: model }
+              created: { type: integer, minimum: 0 }
+              owned_by: { type: string }
+    Health:
+      type: object
+      additionalProperties: false
+      required: [status]
+      properties:
+        status: { const: ok }
+    Ready:
+      type: object
+      additionalProperties: false
+      required: [status, model]
+      properties:
+        status: { const: ready }
+        model: { type: string, minLength: 1 }
