@@ -224,10 +224,14 @@ async fn a_full_queue_answers_429_with_retry_after() {
     server.wait_ready().await;
     let client = reqwest::Client::new();
     let body = json!({"messages": [{"role": "user", "content": "go"}], "stream": true});
-    // One running (its first chunk proves it left the queue), one waiting, the third refused.
+    // One running (its first token proves it left the queue), one waiting, the third refused.
     let mut running = client.post(server.url("/v1/chat/completions")).json(&body).send().await.expect("POST");
     assert_eq!(running.status(), 200);
-    running.chunk().await.expect("first chunk");
+    let mut seen = String::new();
+    while !seen.contains("t0 ") {
+        let chunk = running.chunk().await.expect("a chunk").expect("the stream goes on");
+        seen.push_str(&String::from_utf8_lossy(&chunk));
+    }
     let waiting = client.post(server.url("/v1/chat/completions")).json(&body).send().await.expect("POST");
     assert_eq!(waiting.status(), 200);
     let refused = client.post(server.url("/v1/chat/completions")).json(&body).send().await.expect("POST");
