@@ -48,6 +48,20 @@ pub enum PcmFormat {
     F32Le,
 }
 
+impl std::str::FromStr for PcmFormat {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "s16le" => Ok(PcmFormat::S16Le),
+            "f32le" => Ok(PcmFormat::F32Le),
+            other => Err(format!(
+                "unknown raw PCM format {other:?} (expected s16le or f32le)"
+            )),
+        }
+    }
+}
+
 impl PcmFormat {
     pub fn bytes_per_sample(self) -> usize {
         match self {
@@ -79,7 +93,11 @@ pub enum AudioError {
         max_hz: u32,
     },
     #[error("{origin}: {channels} channels (at most {max} accepted)")]
-    Channels { origin: String, channels: u16, max: u16 },
+    Channels {
+        origin: String,
+        channels: u16,
+        max: u16,
+    },
     #[error("{origin}: {duration_s:.1} s of audio exceeds the limit of {max_s:.1} s")]
     TooLong {
         origin: String,
@@ -94,17 +112,27 @@ pub enum AudioError {
         len: usize,
         frame: usize,
     },
-    #[error("{origin}: resampling failed: {message}")]
-    Resample { origin: String, message: String },
+    #[error("{origin}: sample {index} is not a finite number")]
+    NonFinite { origin: String, index: usize },
+    #[error("{origin}: {source}")]
+    Resample {
+        origin: String,
+        #[source]
+        source: super::resample::ResampleError,
+    },
 }
 
 /// Reads and decodes a WAV file.
 pub fn read_wav_file(path: &Path, limits: &AudioLimits) -> Result<AudioClip, AudioError> {
     let origin = path.display().to_string();
-    let file = std::fs::File::open(path).map_err(|source| AudioError::Io {
+    let io = |source| AudioError::Io {
         path: origin.clone(),
         source,
-    })?;
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    if file.metadata().map_err(io)?.len() == 0 {
+        return Err(AudioError::Empty { origin });
+    }
     decode_wav(std::io::BufReader::new(file), &origin, limits)
 }
 
@@ -127,10 +155,7 @@ fn decode_wav<R: Read + Seek>(
     origin: &str,
     limits: &AudioLimits,
 ) -> Result<AudioClip, AudioError> {
-    let mut wav = hound::WavReader::new(reader).map_err(|e| AudioError::NotWav {
-        origin: origin.into(),
-        message: e.to_string(),
-    })?;
+    let mut wav = hound::WavReader::new(reader).map_err(|e| header_error(origin, e))?;
     let spec = wav.spec();
     check_rate_and_channels(origin, spec.sample_rate, spec.channels, limits)?;
     // The header's frame count is checked before reading; the reader still stops at the real end.
@@ -143,7 +168,11 @@ fn decode_wav<R: Read + Seek>(
     }
     let channels = spec.channels as usize;
     let interleaved: Vec<f32> = match (spec.sample_format, spec.bits_per_sample) {
-        (hound::SampleFormat::Float, 32) => collect(origin, wav.samples::<f32>(), |s| s)?,
+        (hound::SampleFormat::Float, 32) => {
+            let samples = collect(origin, wav.samples::<f32>(), |s| s)?;
+            check_finite(origin, &samples)?;
+            samples
+        }
         (hound::SampleFormat::Int, bits @ (8 | 16 | 24 | 32)) => {
             let scale = 1.0 / (1u64 << (bits - 1)) as f64;
             collect(origin, wav.samples::<i32>(), |s| (s as f64 * scale) as f32)?
@@ -165,6 +194,39 @@ fn decode_wav<R: Read + Seek>(
         samples: downmix(&interleaved, channels),
         sample_rate_hz: spec.sample_rate,
     })
+}
+
+/// Maps a header-parsing failure of hound to the error that names the problem.
+fn header_error(origin: &str, e: hound::Error) -> AudioError {
+    match e {
+        // hound reports a short read as a plain I/O error ("Failed to read enough bytes").
+        hound::Error::IoError(e) => AudioError::Truncated {
+            origin: origin.into(),
+            message: format!("the file ends inside the WAV header ({e})"),
+        },
+        hound::Error::Unsupported => AudioError::UnsupportedFormat {
+            origin: origin.into(),
+            message: "the WAV encoding is not PCM integer or 32-bit float".into(),
+        },
+        hound::Error::TooWide => AudioError::UnsupportedFormat {
+            origin: origin.into(),
+            message: "samples wider than 32 bits".into(),
+        },
+        other => AudioError::NotWav {
+            origin: origin.into(),
+            message: other.to_string(),
+        },
+    }
+}
+
+fn check_finite(origin: &str, samples: &[f32]) -> Result<(), AudioError> {
+    match samples.iter().position(|s| !s.is_finite()) {
+        Some(index) => Err(AudioError::NonFinite {
+            origin: origin.into(),
+            index,
+        }),
+        None => Ok(()),
+    }
 }
 
 fn collect<T, I: Iterator<Item = hound::Result<T>>>(
@@ -192,6 +254,11 @@ pub fn decode_pcm(
     limits: &AudioLimits,
 ) -> Result<AudioClip, AudioError> {
     check_rate_and_channels(origin, sample_rate_hz, channels, limits)?;
+    if bytes.is_empty() {
+        return Err(AudioError::Empty {
+            origin: origin.into(),
+        });
+    }
     let frame = format.bytes_per_sample() * channels as usize;
     if bytes.len() % frame != 0 {
         return Err(AudioError::PartialFrame {
@@ -202,6 +269,7 @@ pub fn decode_pcm(
     }
     check_duration(origin, (bytes.len() / frame) as u64, sample_rate_hz, limits)?;
     let interleaved = pcm_samples(bytes, format);
+    check_finite(origin, &interleaved)?;
     Ok(AudioClip {
         samples: downmix(&interleaved, channels as usize),
         sample_rate_hz,
@@ -295,4 +363,103 @@ pub fn write_wav_f32(path: &Path, clip: &AudioClip) -> Result<(), AudioError> {
         writer.write_sample(s).map_err(io)?;
     }
     writer.finalize().map_err(io)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn encode(
+        spec: hound::WavSpec,
+        write: impl FnOnce(&mut hound::WavWriter<&mut std::io::Cursor<Vec<u8>>>),
+    ) -> Vec<u8> {
+        let mut cursor = std::io::Cursor::new(Vec::new());
+        {
+            let mut w = hound::WavWriter::new(&mut cursor, spec).unwrap();
+            write(&mut w);
+            w.finalize().unwrap();
+        }
+        cursor.into_inner()
+    }
+
+    fn int_spec(bits: u16, channels: u16) -> hound::WavSpec {
+        hound::WavSpec {
+            channels,
+            sample_rate: 22_050,
+            bits_per_sample: bits,
+            sample_format: hound::SampleFormat::Int,
+        }
+    }
+
+    #[test]
+    fn integer_depths_scale_like_soundfile() {
+        for bits in [8u16, 16, 24, 32] {
+            let full = 1i64 << (bits - 1);
+            let values = [-full, -full / 2, 0, full / 4, full - 1];
+            let bytes = encode(int_spec(bits, 1), |w| {
+                for v in values {
+                    w.write_sample(v as i32).unwrap();
+                }
+            });
+            let clip = decode_wav_bytes(&bytes, "t.wav", &AudioLimits::default()).unwrap();
+            assert_eq!(clip.sample_rate_hz, 22_050);
+            let want: Vec<f32> = values
+                .iter()
+                .map(|v| (*v as f64 / full as f64) as f32)
+                .collect();
+            assert_eq!(clip.samples, want, "{bits}-bit");
+        }
+    }
+
+    #[test]
+    fn float_and_channel_mean() {
+        let spec = hound::WavSpec {
+            channels: 3,
+            sample_rate: 48_000,
+            bits_per_sample: 32,
+            sample_format: hound::SampleFormat::Float,
+        };
+        let bytes = encode(spec, |w| {
+            for v in [0.3f32, -0.6, 0.9, 1.5, 0.0, 0.0] {
+                w.write_sample(v).unwrap();
+            }
+        });
+        let clip = decode_wav_bytes(&bytes, "t.wav", &AudioLimits::default()).unwrap();
+        assert_eq!(clip.samples, vec![(0.3f32 + -0.6 + 0.9) / 3.0, 1.5 / 3.0]);
+        assert!((clip.duration_s() - 2.0 / 48_000.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn raw_pcm_both_formats() {
+        let s16: Vec<u8> = [i16::MIN, 0, 16_384, -16_384]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let clip = decode_pcm(
+            &s16,
+            PcmFormat::S16Le,
+            16_000,
+            2,
+            "pcm",
+            &AudioLimits::default(),
+        )
+        .unwrap();
+        assert_eq!(clip.samples, vec![-0.5, 0.0]);
+        let f32s: Vec<u8> = [0.25f32, -1.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let clip = decode_pcm(
+            &f32s,
+            PcmFormat::F32Le,
+            8_000,
+            1,
+            "pcm",
+            &AudioLimits::default(),
+        )
+        .unwrap();
+        assert_eq!(clip.samples, vec![0.25, -1.0]);
+        assert_eq!("s16le".parse::<PcmFormat>(), Ok(PcmFormat::S16Le));
+        assert!("s24le".parse::<PcmFormat>().unwrap_err().contains("s24le"));
+    }
 }
