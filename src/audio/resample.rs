@@ -305,7 +305,9 @@ mod tests {
 
     fn sine(freq_hz: f64, rate_hz: u32, n: usize) -> Vec<f32> {
         (0..n)
-            .map(|i| (2.0 * std::f64::consts::PI * freq_hz * i as f64 / rate_hz as f64).sin() as f32)
+            .map(|i| {
+                (2.0 * std::f64::consts::PI * freq_hz * i as f64 / rate_hz as f64).sin() as f32
+            })
             .collect()
     }
 
@@ -365,7 +367,9 @@ mod tests {
 
     #[test]
     fn chunked_pushes_equal_one_push() {
-        let x: Vec<f32> = (0..20_000).map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0).collect();
+        let x: Vec<f32> = (0..20_000)
+            .map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0)
+            .collect();
         let whole = resample(&x, 22_050, 16_000).unwrap();
         let mut r = StreamResampler::new(22_050, 16_000).unwrap();
         let mut out = Vec::new();
@@ -378,9 +382,18 @@ mod tests {
 
     #[test]
     fn lengths_follow_librosa() {
-        for (n, from) in [(1001usize, 44_100u32), (12_345, 44_100), (1005, 32_000), (3, 96_000)] {
+        for (n, from) in [
+            (1001usize, 44_100u32),
+            (12_345, 44_100),
+            (1005, 32_000),
+            (3, 96_000),
+        ] {
             let y = resample(&vec![0.1; n], from, 16_000).unwrap();
-            assert_eq!(y.len() as u64, output_len(n as u64, from, 16_000), "{n} @ {from}");
+            assert_eq!(
+                y.len() as u64,
+                output_len(n as u64, from, 16_000),
+                "{n} @ {from}"
+            );
         }
         assert_eq!(soxr_len(1005, 32_000, 16_000), 503);
         assert_eq!(soxr_len(1001, 44_100, 16_000), 363);
@@ -398,7 +411,9 @@ mod tests {
 
     #[test]
     fn zero_rate_is_an_error() {
-        let err = StreamResampler::new(0, 16_000).err().expect("zero rate must fail");
+        let err = StreamResampler::new(0, 16_000)
+            .err()
+            .expect("zero rate must fail");
         assert!(err.to_string().contains("zero"), "{err}");
     }
 }
