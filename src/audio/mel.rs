@@ -1,1 +1,477 @@
-//! TODO(audio): mel
+//! The Whisper log-mel front end, as transformers' `WhisperFeatureExtractor` computes it (torch path,
+//! `_torch_extract_fbank_features`) with the settings of the checkpoint's processor config.
+//!
+//! The reference pads every clip to `chunk_length` seconds (300 s for Qwen2.5-Omni: 30 000 frames)
+//! and takes the log-mel of the whole padded buffer, but only the global maximum of that spectrogram
+//! reaches the valid frames (through the `max − 8` floor). Here only the frames that see signal are
+//! computed — the frames up to the clip end plus those whose window still reaches back into it, and,
+//! for a clip that fills the buffer, those that the end reflection folds back onto it — and every
+//! other frame, which holds nothing but `padding_value`, is represented by one computed padding frame.
+//! The result is identical to computing all frames.
+
+use std::ops::Range;
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use realfft::{RealFftPlanner, RealToComplex};
+use serde::Deserialize;
+use serde_json::Value;
+
+/// The log clamp of `_torch_extract_fbank_features`.
+const LOG_CLAMP: f64 = 1e-10;
+
+#[derive(Debug, thiserror::Error)]
+pub enum MelError {
+    #[error("{origin}: feature_extractor.{field}: {message}")]
+    Config {
+        origin: String,
+        field: &'static str,
+        message: String,
+    },
+    #[error("{origin}: invalid feature_extractor section: {source}")]
+    Json {
+        origin: String,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("no audio samples to extract features from")]
+    Empty,
+    #[error("building the features tensor: {0}")]
+    Tensor(#[from] candle_core::Error),
+}
+
+/// The feature extractor's settings (`preprocessor_config.json`). Missing fields take the defaults of
+/// transformers' `WhisperFeatureExtractor.__init__`; a missing section takes Qwen2.5-Omni's released
+/// values ([`FeatureExtractorConfig::omni`]).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct FeatureExtractorConfig {
+    #[serde(default = "defaults::feature_size")]
+    pub feature_size: usize,
+    #[serde(default = "defaults::sampling_rate")]
+    pub sampling_rate: u32,
+    #[serde(default = "defaults::hop_length")]
+    pub hop_length: usize,
+    /// Seconds every clip is padded (or truncated) to.
+    #[serde(default = "defaults::chunk_length")]
+    pub chunk_length: usize,
+    #[serde(default = "defaults::n_fft")]
+    pub n_fft: usize,
+    #[serde(default)]
+    pub padding_value: f32,
+    #[serde(default)]
+    pub dither: f64,
+}
+
+mod defaults {
+    pub fn feature_size() -> usize {
+        80
+    }
+    pub fn sampling_rate() -> u32 {
+        16_000
+    }
+    pub fn hop_length() -> usize {
+        160
+    }
+    pub fn chunk_length() -> usize {
+        30
+    }
+    pub fn n_fft() -> usize {
+        400
+    }
+}
+
+impl FeatureExtractorConfig {
+    /// Qwen2.5-Omni's released `preprocessor_config.json`.
+    pub fn omni() -> Self {
+        Self {
+            feature_size: 128,
+            sampling_rate: 16_000,
+            hop_length: 160,
+            chunk_length: 300,
+            n_fft: 400,
+            padding_value: 0.0,
+            dither: 0.0,
+        }
+    }
+
+    /// Parses the `feature_extractor` section returned by `config::load_processor_sections`;
+    /// `origin` names the model directory in errors.
+    pub fn from_section(section: &Value, origin: &str) -> Result<Self, MelError> {
+        if section.as_object().is_none_or(|o| o.is_empty()) {
+            return Ok(Self::omni());
+        }
+        if let Some(kind) = section
+            .get("feature_extractor_type")
+            .and_then(Value::as_str)
+        {
+            if kind != "WhisperFeatureExtractor" {
+                return Err(MelError::Config {
+                    origin: origin.into(),
+                    field: "feature_extractor_type",
+                    message: format!(
+                        "{kind:?} is not supported (expected WhisperFeatureExtractor)"
+                    ),
+                });
+            }
+        }
+        let cfg: Self =
+            serde_json::from_value(section.clone()).map_err(|source| MelError::Json {
+                origin: origin.into(),
+                source,
+            })?;
+        cfg.validate(origin)?;
+        Ok(cfg)
+    }
+
+    fn validate(&self, origin: &str) -> Result<(), MelError> {
+        let bad = |field, message: String| {
+            Err(MelError::Config {
+                origin: origin.into(),
+                field,
+                message,
+            })
+        };
+        if self.feature_size == 0 {
+            return bad("feature_size", "must be at least 1".into());
+        }
+        if self.n_fft < 2 {
+            return bad("n_fft", format!("{} is too small", self.n_fft));
+        }
+        if self.hop_length == 0 {
+            return bad("hop_length", "must be at least 1".into());
+        }
+        if self.sampling_rate == 0 {
+            return bad("sampling_rate", "must be positive".into());
+        }
+        if self.n_samples() <= self.n_fft / 2 || self.nb_max_frames() == 0 {
+            return bad(
+                "chunk_length",
+                format!(
+                    "{} s is shorter than one analysis window",
+                    self.chunk_length
+                ),
+            );
+        }
+        if self.dither != 0.0 {
+            return bad(
+                "dither",
+                format!(
+                    "{} is not supported (it makes features random)",
+                    self.dither
+                ),
+            );
+        }
+        if !self.padding_value.is_finite() {
+            return bad("padding_value", "must be finite".into());
+        }
+        Ok(())
+    }
+
+    /// Samples every clip is padded or truncated to.
+    pub fn n_samples(&self) -> usize {
+        self.chunk_length * self.sampling_rate as usize
+    }
+
+    /// Frames of the padded spectrogram (after the reference drops the last STFT frame).
+    pub fn nb_max_frames(&self) -> usize {
+        let pad = self.n_fft / 2;
+        (self.n_samples() + 2 * pad).saturating_sub(self.n_fft) / self.hop_length
+    }
+
+    /// Frames of a clip of `n` samples that the attention mask marks valid: `ceil(n / hop)`.
+    pub fn valid_frames(&self, n: usize) -> usize {
+        n.min(self.n_samples())
+            .div_ceil(self.hop_length)
+            .min(self.nb_max_frames())
+    }
+}
+
+/// Log-mel features of one clip: only the valid frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Features {
+    pub n_mels: usize,
+    pub n_frames: usize,
+    /// `[n_mels, n_frames]`, row-major.
+    pub data: Vec<f32>,
+    /// Maximum of the raw log10 spectrogram over the whole padded window (the floor is this − 8).
+    pub log_max: f32,
+    /// Length of the padded window in frames (the attention mask's length).
+    pub padded_frames: usize,
+}
+
+impl Features {
+    /// `[n_mels, n_frames]` f32.
+    pub fn to_tensor(&self, device: &Device) -> candle_core::Result<Tensor> {
+        Tensor::from_slice(&self.data, (self.n_mels, self.n_frames), device)
+    }
+
+    /// The `feature_attention_mask`: 1 for the valid frames, 0 for the padding.
+    pub fn attention_mask(&self) -> Vec<i64> {
+        let mut mask = vec![0i64; self.padded_frames];
+        mask[..self.n_frames].fill(1);
+        mask
+    }
+}
+
+/// A clip seen as the reference's STFT input: truncated/padded to `n_samples`, then reflect-padded
+/// by `n_fft / 2` on both sides (torch.stft's `center=True`).
+#[derive(Debug, Clone, Copy)]
+pub struct PaddedSignal<'a> {
+    samples: &'a [f32],
+    buffer_len: usize,
+    padding_value: f32,
+    centre_pad: usize,
+}
+
+impl<'a> PaddedSignal<'a> {
+    pub fn new(samples: &'a [f32], cfg: &FeatureExtractorConfig) -> Self {
+        let buffer_len = cfg.n_samples();
+        Self {
+            samples: &samples[..samples.len().min(buffer_len)],
+            buffer_len,
+            padding_value: cfg.padding_value,
+            centre_pad: cfg.n_fft / 2,
+        }
+    }
+
+    /// Sample `i` of the centre-padded buffer (`i` counts from the start of the reflect padding).
+    fn get(&self, i: usize) -> f32 {
+        let i = i as isize - self.centre_pad as isize;
+        let last = self.buffer_len as isize - 1;
+        let j = if i < 0 {
+            -i
+        } else if i > last {
+            2 * last - i
+        } else {
+            i
+        } as usize;
+        self.samples.get(j).copied().unwrap_or(self.padding_value)
+    }
+}
+
+/// The front end: window, FFT plan and mel filter bank for one config.
+pub struct LogMelSpectrogram {
+    cfg: FeatureExtractorConfig,
+    window: Vec<f64>,
+    filters: Vec<MelFilter>,
+    fft: Arc<dyn RealToComplex<f64>>,
+}
+
+/// One triangular filter: its non-zero weights from FFT bin `start` on.
+struct MelFilter {
+    start: usize,
+    weights: Vec<f64>,
+}
+
+impl LogMelSpectrogram {
+    pub fn new(cfg: FeatureExtractorConfig) -> Self {
+        let fft = RealFftPlanner::<f64>::new().plan_fft_forward(cfg.n_fft);
+        let window = hann_window(cfg.n_fft);
+        let filters = slaney_mel_filters(cfg.n_fft / 2 + 1, cfg.feature_size, cfg.sampling_rate);
+        Self {
+            cfg,
+            window,
+            filters,
+            fft,
+        }
+    }
+
+    pub fn config(&self) -> &FeatureExtractorConfig {
+        &self.cfg
+    }
+
+    /// The features of a mono clip at `config().sampling_rate`.
+    pub fn features(&self, samples: &[f32]) -> Result<Features, MelError> {
+        if samples.is_empty() {
+            return Err(MelError::Empty);
+        }
+        let signal = PaddedSignal::new(samples, &self.cfg);
+        let n = signal.samples.len();
+        let total = self.cfg.nb_max_frames();
+        let (head, tail) = self.signal_frames(n);
+        let mut raw = Vec::new();
+        self.raw_frames(&signal, 0..head.end, &mut raw);
+        let mut log_max = max_of(&raw);
+        if tail.start < total {
+            let mut folded = Vec::new();
+            self.raw_frames(&signal, tail.start..total, &mut folded);
+            log_max = log_max.max(max_of(&folded));
+        }
+        if head.end < tail.start {
+            log_max = log_max.max(max_of(&self.padding_frame()));
+        }
+        let n_frames = self.cfg.valid_frames(n);
+        Ok(self.finalize(&raw[..n_frames * self.cfg.feature_size], log_max))
+    }
+
+    /// For a clip of `n` samples: the leading frames that see signal (`0..head`) and the start of the
+    /// trailing frames that the end reflection folds back onto it (`tail..`); frames in between hold
+    /// only padding.
+    fn signal_frames(&self, n: usize) -> (Range<usize>, Range<usize>) {
+        let (hop, pad, n_fft) = (self.cfg.hop_length, self.cfg.n_fft / 2, self.cfg.n_fft);
+        let total = self.cfg.nb_max_frames();
+        let head = (n + pad).div_ceil(hop).min(total);
+        // Frame t's last buffer index t·hop − pad + n_fft − 1 reflects to 2(L−1) − that; it sees
+        // signal once that is below n.
+        let fold = 2 * (self.cfg.n_samples() - 1) + pad + 1;
+        let tail = match fold.checked_sub(n + n_fft) {
+            Some(d) => (d / hop + 1).max(head),
+            None => head,
+        }
+        .min(total);
+        (0..head, tail..total)
+    }
+
+    /// Raw `log10(max(mel, 1e-10))` of `frames`, appended frame-major (`n_mels` values per frame).
+    pub fn raw_frames(&self, signal: &PaddedSignal, frames: Range<usize>, out: &mut Vec<f32>) {
+        let n_fft = self.cfg.n_fft;
+        let mut input = self.fft.make_input_vec();
+        let mut spectrum = self.fft.make_output_vec();
+        let mut scratch = self.fft.make_scratch_vec();
+        let mut power = vec![0.0f64; n_fft / 2 + 1];
+        out.reserve(frames.len() * self.filters.len());
+        for t in frames {
+            let start = t * self.cfg.hop_length;
+            for (q, (x, w)) in input.iter_mut().zip(&self.window).enumerate() {
+                *x = signal.get(start + q) as f64 * w;
+            }
+            self.fft
+                .process_with_scratch(&mut input, &mut spectrum, &mut scratch)
+                .expect("FFT buffers come from the plan that processes them");
+            for (p, c) in power.iter_mut().zip(&spectrum) {
+                *p = c.norm_sqr();
+            }
+            out.extend(self.filters.iter().map(|f| {
+                let mel: f64 = f
+                    .weights
+                    .iter()
+                    .zip(&power[f.start..])
+                    .map(|(w, p)| w * p)
+                    .sum();
+                mel.max(LOG_CLAMP).log10() as f32
+            }));
+        }
+    }
+
+    /// Raw log-mel of a frame that holds only `padding_value` (all frames past the clip's reach).
+    pub fn padding_frame(&self) -> Vec<f32> {
+        let padding = [];
+        let signal = PaddedSignal {
+            samples: &padding,
+            buffer_len: self.cfg.n_samples(),
+            padding_value: self.cfg.padding_value,
+            centre_pad: self.cfg.n_fft / 2,
+        };
+        let mut out = Vec::new();
+        self.raw_frames(&signal, 0..1, &mut out);
+        out
+    }
+
+    /// Applies the floor at `log_max − 8` and the `(x + 4) / 4` scaling in f32, as the reference, and
+    /// transposes frame-major raw values to `[n_mels, frames]`.
+    pub fn finalize(&self, raw: &[f32], log_max: f32) -> Features {
+        let n_mels = self.cfg.feature_size;
+        let n_frames = raw.len() / n_mels;
+        let floor = log_max - 8.0;
+        let mut data = vec![0.0f32; n_mels * n_frames];
+        for (t, frame) in raw.chunks_exact(n_mels).enumerate() {
+            for (m, v) in frame.iter().enumerate() {
+                data[m * n_frames + t] = (v.max(floor) + 4.0) / 4.0;
+            }
+        }
+        Features {
+            n_mels,
+            n_frames,
+            data,
+            log_max,
+            padded_frames: self.cfg.nb_max_frames(),
+        }
+    }
+}
+
+pub fn max_of(values: &[f32]) -> f32 {
+    values.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// torch's periodic `hann_window` in f32: `0.5 − 0.5·cos(n · f32(2π/N))` (ATen `hamming_window`).
+fn hann_window(n: usize) -> Vec<f64> {
+    let step = (2.0 * std::f64::consts::PI / n as f64) as f32;
+    (0..n)
+        .map(|i| {
+            let arg = i as f32 * step;
+            (0.5f32 - 0.5f32 * (arg as f64).cos() as f32) as f64
+        })
+        .collect()
+}
+
+/// `audio_utils.mel_filter_bank(num_frequency_bins, num_mel_filters, 0, 8000, sampling_rate,
+/// norm="slaney", mel_scale="slaney")` in f64, rounded to f32 as the torch path uses it.
+fn slaney_mel_filters(n_bins: usize, n_mels: usize, sampling_rate: u32) -> Vec<MelFilter> {
+    let mel_max = hertz_to_mel(8000.0);
+    // np.linspace: start + i·step, the last point set to the stop value.
+    let step = mel_max / (n_mels + 1) as f64;
+    let filter_freqs: Vec<f64> = (0..n_mels + 2)
+        .map(|i| {
+            if i == n_mels + 1 {
+                mel_max
+            } else {
+                i as f64 * step
+            }
+        })
+        .map(mel_to_hertz)
+        .collect();
+    let nyquist = (sampling_rate / 2) as f64;
+    let bin_step = nyquist / (n_bins - 1) as f64;
+    let fft_freqs: Vec<f64> = (0..n_bins)
+        .map(|i| {
+            if i == n_bins - 1 {
+                nyquist
+            } else {
+                i as f64 * bin_step
+            }
+        })
+        .collect();
+    (0..n_mels)
+        .map(|m| {
+            let (lo, centre, hi) = (filter_freqs[m], filter_freqs[m + 1], filter_freqs[m + 2]);
+            let enorm = 2.0 / (hi - lo);
+            let dense: Vec<f64> = fft_freqs
+                .iter()
+                .map(|f| {
+                    let down = -(lo - f) / (centre - lo);
+                    let up = (hi - f) / (hi - centre);
+                    (down.min(up).max(0.0) * enorm) as f32 as f64
+                })
+                .collect();
+            // An empty filter (more mel bins than the FFT resolves) keeps no weights.
+            let start = dense.iter().position(|w| *w != 0.0).unwrap_or(0);
+            let end = dense.iter().rposition(|w| *w != 0.0).map_or(0, |e| e + 1);
+            MelFilter {
+                start,
+                weights: dense[start..end.max(start)].to_vec(),
+            }
+        })
+        .collect()
+}
+
+const MIN_LOG_HERTZ: f64 = 1000.0;
+const MIN_LOG_MEL: f64 = 15.0;
+
+fn hertz_to_mel(freq: f64) -> f64 {
+    if freq >= MIN_LOG_HERTZ {
+        MIN_LOG_MEL + (freq / MIN_LOG_HERTZ).ln() * (27.0 / 6.4f64.ln())
+    } else {
+        3.0 * freq / 200.0
+    }
+}
+
+fn mel_to_hertz(mel: f64) -> f64 {
+    if mel >= MIN_LOG_MEL {
+        MIN_LOG_HERTZ * ((6.4f64.ln() / 27.0) * (mel - MIN_LOG_MEL)).exp()
+    } else {
+        200.0 * mel / 3.0
+    }
+}
+
+#[cfg(test)]
+mod tests;
