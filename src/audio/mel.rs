@@ -282,16 +282,31 @@ impl LogMelSpectrogram {
 
     /// The features of a mono clip at `config().sampling_rate`.
     pub fn features(&self, samples: &[f32]) -> Result<Features, MelError> {
+        let mut raw = Vec::new();
+        let log_max = self.complete_raw(samples, &mut raw)?;
+        let n_frames = self.cfg.valid_frames(samples.len());
+        Ok(self.finalize(&raw[..n_frames * self.cfg.feature_size], log_max))
+    }
+
+    /// Extends `raw` — the frame-major raw log-mel of the clip's first `raw.len() / n_mels` frames,
+    /// as a stream computed them — to every leading frame that sees the clip, and returns the maximum
+    /// over the whole padded window (frames folded back by the end reflection and the padding frames
+    /// included). `raw` must not hold more frames than the clip's valid ones.
+    pub fn complete_raw(&self, samples: &[f32], raw: &mut Vec<f32>) -> Result<f32, MelError> {
         if samples.is_empty() {
             return Err(MelError::Empty);
         }
         let signal = PaddedSignal::new(samples, &self.cfg);
-        let n = signal.samples.len();
+        let n_mels = self.cfg.feature_size;
         let total = self.cfg.nb_max_frames();
-        let (head, tail) = self.signal_frames(n);
-        let mut raw = Vec::new();
-        self.raw_frames(&signal, 0..head.end, &mut raw);
-        let mut log_max = max_of(&raw);
+        let (head, tail) = self.signal_frames(signal.samples.len());
+        let done = raw.len() / n_mels;
+        assert!(
+            raw.len() % n_mels == 0 && done <= head.end,
+            "raw holds whole frames, and only frames that see the clip"
+        );
+        self.raw_frames(&signal, done..head.end, raw);
+        let mut log_max = max_of(raw);
         if tail.start < total {
             let mut folded = Vec::new();
             self.raw_frames(&signal, tail.start..total, &mut folded);
@@ -300,8 +315,18 @@ impl LogMelSpectrogram {
         if head.end < tail.start {
             log_max = log_max.max(max_of(&self.padding_frame()));
         }
-        let n_frames = self.cfg.valid_frames(n);
-        Ok(self.finalize(&raw[..n_frames * self.cfg.feature_size], log_max))
+        Ok(log_max)
+    }
+
+    /// Leading frames that `received` samples determine completely (a frame reaches `n_fft / 2`
+    /// samples past its centre): what a stream can compute before the clip ends.
+    pub fn final_frames(&self, received: usize) -> usize {
+        let reach = self.cfg.n_fft - self.cfg.n_fft / 2;
+        let received = received.min(self.cfg.n_samples());
+        match received.checked_sub(reach) {
+            Some(r) => (r / self.cfg.hop_length + 1).min(self.cfg.nb_max_frames()),
+            None => 0,
+        }
     }
 
     /// For a clip of `n` samples: the leading frames that see signal (`0..head`) and the start of the

@@ -1,5 +1,6 @@
 //! The `echovla` command line: one file per subcommand.
 
+mod audio_features;
 mod common;
 mod generate;
 mod inspect;
@@ -21,11 +22,14 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Generate text from a prompt (or a multimodal conversation file).
     Generate(generate::GenerateArgs),
+    /// Log-mel features (and, with --model, audio embeddings) of a WAV or raw PCM file.
+    AudioFeatures(audio_features::AudioFeaturesArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Inspect(args) => inspect::run(args),
         Command::Generate(args) => generate::run(args),
+        Command::AudioFeatures(args) => audio_features::run(args),
     }
 }

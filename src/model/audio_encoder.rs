@@ -58,6 +58,8 @@ pub struct AudioEncoder {
     n_window: usize,
     d_model: usize,
     output_dim: usize,
+    /// The weights' dtype: inputs are cast to it, outputs come back as f32.
+    dtype: DType,
 }
 
 impl AudioEncoder {
@@ -80,7 +82,9 @@ impl AudioEncoder {
             .map_err(w)?;
         let ln_post = candle_nn::layer_norm(d, LAYER_NORM_EPS, vb.pp("ln_post")).map_err(w)?;
         let proj = candle_nn::linear(d, cfg.output_dim, vb.pp("proj")).map_err(w)?;
-        let positions = sinusoids(cfg.n_window, d, vb.device()).map_err(w)?;
+        let positions = sinusoids(cfg.n_window, d, vb.device())
+            .and_then(|p| p.to_dtype(vb.dtype()))
+            .map_err(w)?;
         Ok(Self {
             conv1,
             conv2,
@@ -92,6 +96,7 @@ impl AudioEncoder {
             n_window: cfg.n_window,
             d_model: d,
             output_dim: cfg.output_dim,
+            dtype: vb.dtype(),
         })
     }
 
@@ -122,6 +127,10 @@ impl AudioEncoder {
         for (i, f) in features.iter().enumerate() {
             frames.push(self.check_features(f, i)?);
         }
+        let features: Vec<Tensor> = features
+            .iter()
+            .map(|f| f.to_device(self.device())?.to_dtype(self.dtype))
+            .collect::<candle_core::Result<_>>()?;
         // Full chunks of every audio as one [B, n_mels, cl] batch; the tails one by one.
         let mut full = Vec::new();
         let mut tails = Vec::new();
@@ -173,7 +182,10 @@ impl AudioEncoder {
                 self.chunk_frames()
             )));
         }
-        let x = chunk.unsqueeze(0)?;
+        let x = chunk
+            .to_device(self.device())?
+            .to_dtype(self.dtype)?
+            .unsqueeze(0)?;
         Ok(if c == self.chunk_frames() {
             self.hidden_states(Some(&x), &[])?
         } else {
@@ -197,7 +209,10 @@ impl AudioEncoder {
             .reshape((pairs, 2, self.d_model))?;
         // (a + b) / 2, as the reference's index-based pooling.
         let pooled = ((x.narrow(1, 0, 1)? + x.narrow(1, 1, 1)?)? / 2.0)?.squeeze(1)?;
-        Ok(self.proj.forward(&self.ln_post.forward(&pooled)?)?)
+        Ok(self
+            .proj
+            .forward(&self.ln_post.forward(&pooled)?)?
+            .to_dtype(DType::F32)?)
     }
 
     fn check_features(&self, f: &Tensor, index: usize) -> Result<usize, AudioEncoderError> {

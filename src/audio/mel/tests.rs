@@ -147,3 +147,32 @@ fn empty_clip_is_an_error() {
     let mel = LogMelSpectrogram::new(short_cfg(1, 0.0));
     assert!(matches!(mel.features(&[]), Err(MelError::Empty)));
 }
+
+#[test]
+fn frames_from_a_prefix_are_final() {
+    let mel = LogMelSpectrogram::new(short_cfg(1, 0.0));
+    let x = noise(9_000, 5);
+    let whole = mel.features(&x).unwrap();
+    for prefix in [0usize, 199, 200, 201, 359, 360, 5_000] {
+        let done = mel.final_frames(prefix);
+        let mut raw = Vec::new();
+        mel.raw_frames(
+            &PaddedSignal::new(&x[..prefix], mel.config()),
+            0..done,
+            &mut raw,
+        );
+        let log_max = mel.complete_raw(&x, &mut raw).unwrap();
+        let n = mel.config().valid_frames(x.len());
+        assert_eq!(
+            mel.finalize(&raw[..n * 40], log_max),
+            whole,
+            "prefix {prefix}"
+        );
+    }
+    assert_eq!(mel.final_frames(199), 0);
+    assert_eq!(mel.final_frames(200), 1);
+    assert_eq!(mel.final_frames(359), 1);
+    assert_eq!(mel.final_frames(360), 2);
+    // The last of the window's 100 frames reaches past its end: the reflection decides it.
+    assert_eq!(mel.final_frames(1_000_000), 99);
+}
