@@ -10,7 +10,10 @@
 //! chunk holds values below the final `max − 8`, its features differ from the whole-clip ones.
 //! [`ClampPolicy::Exact`] re-encodes exactly those chunks at `finish` (the result then equals
 //! whole-clip encoding); [`ClampPolicy::Running`] keeps them. [`StreamStats`] reports how often it
-//! happened; on the fixtures' espeak speech the running maximum is final within the first chunk.
+//! happened. Measured on the fixtures' 60 s of espeak speech (`tests/audio_stream.rs`): 31 % of the
+//! feature values sit on the floor, so although the running maximum was never more than 0.004 log10
+//! units below the final one, 11 of the 30 early chunks were stale; keeping them (Running) moves the
+//! embeddings by rel L2 2.4e-4, re-encoding them (Exact) costs 11 chunk encodes at `finish`.
 
 use std::sync::Arc;
 
