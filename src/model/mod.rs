@@ -6,3 +6,4 @@ pub mod rope;
 pub mod text;
 pub mod thinker;
 pub mod vision_encoder;
+pub mod vision_windows;

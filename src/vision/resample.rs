@@ -1,0 +1,282 @@
+//! A port of PIL's `ImagingResample` (libImaging/Resample.c) for 8-bit RGB: the separable convolution
+//! behind `Image.resize(size, resample)`.
+//!
+//! The filter support is scaled by the downscale factor (antialiasing), coefficients are computed in
+//! f64, normalised, then quantised to 22 fractional bits; each pass accumulates in i32 and rounds and
+//! clamps to u8, and the horizontal pass runs first over only the rows the vertical pass reads. With
+//! the same arithmetic the output is bit-identical to PIL's.
+
+/// PIL's resampling filters (`PIL.Image.Resampling`), by their integer codes in processor configs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Filter {
+    Lanczos,
+    Bilinear,
+    Bicubic,
+    Box,
+    Hamming,
+}
+
+impl Filter {
+    /// The filter for a PIL resample code; `None` for NEAREST (0) and unknown codes.
+    pub fn from_pil_code(code: i64) -> Option<Self> {
+        match code {
+            1 => Some(Filter::Lanczos),
+            2 => Some(Filter::Bilinear),
+            3 => Some(Filter::Bicubic),
+            4 => Some(Filter::Box),
+            5 => Some(Filter::Hamming),
+            _ => None,
+        }
+    }
+
+    fn support(self) -> f64 {
+        match self {
+            Filter::Box => 0.5,
+            Filter::Bilinear | Filter::Hamming => 1.0,
+            Filter::Bicubic => 2.0,
+            Filter::Lanczos => 3.0,
+        }
+    }
+
+    fn weight(self, x: f64) -> f64 {
+        match self {
+            Filter::Box => {
+                if x > -0.5 && x <= 0.5 {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Filter::Bilinear => {
+                let x = x.abs();
+                if x < 1.0 {
+                    1.0 - x
+                } else {
+                    0.0
+                }
+            }
+            Filter::Hamming => {
+                let x = x.abs();
+                if x == 0.0 {
+                    1.0
+                } else if x >= 1.0 {
+                    0.0
+                } else {
+                    let x = x * std::f64::consts::PI;
+                    // PIL writes the constants as C floats.
+                    x.sin() / x * (0.54f32 as f64 + 0.46f32 as f64 * x.cos())
+                }
+            }
+            Filter::Bicubic => {
+                const A: f64 = -0.5;
+                let x = x.abs();
+                if x < 1.0 {
+                    ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+                } else if x < 2.0 {
+                    (((x - 5.0) * x + 8.0) * x - 4.0) * A
+                } else {
+                    0.0
+                }
+            }
+            Filter::Lanczos => {
+                if (-3.0..3.0).contains(&x) {
+                    sinc(x) * sinc(x / 3.0)
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+}
+
+fn sinc(x: f64) -> f64 {
+    if x == 0.0 {
+        1.0
+    } else {
+        let x = x * std::f64::consts::PI;
+        x.sin() / x
+    }
+}
+
+const PRECISION_BITS: u32 = 32 - 8 - 2;
+
+/// Per output pixel: first input index, tap count, and `ksize` fixed-point weights.
+struct Coefficients {
+    ksize: usize,
+    bounds: Vec<(usize, usize)>,
+    weights: Vec<i32>,
+}
+
+/// `precompute_coeffs` + `normalize_coeffs_8bpc` for the whole input range (box = 0..in_size).
+fn precompute_coeffs(in_size: usize, out_size: usize, filter: Filter) -> Coefficients {
+    // PIL takes the box as C floats; for integer sizes the difference is exact.
+    let scale = (in_size as f32 - 0.0f32) as f64 / out_size as f64;
+    let filterscale = scale.max(1.0);
+    let support = filter.support() * filterscale;
+    let ksize = support.ceil() as usize * 2 + 1;
+    let mut bounds = Vec::with_capacity(out_size);
+    let mut weights = vec![0i32; out_size * ksize];
+    let mut k = vec![0f64; ksize];
+    for xx in 0..out_size {
+        let center = (xx as f64 + 0.5) * scale;
+        let ss = 1.0 / filterscale;
+        // C's (int) cast truncates toward zero; negatives are clamped to 0 right after.
+        let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+        let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
+        let taps = xmax.saturating_sub(xmin);
+        let mut ww = 0.0;
+        for (x, kx) in k.iter_mut().enumerate().take(taps) {
+            let w = filter.weight((x as f64 + xmin as f64 - center + 0.5) * ss);
+            *kx = w;
+            ww += w;
+        }
+        let row = &mut weights[xx * ksize..(xx + 1) * ksize];
+        for (x, kx) in k.iter().enumerate().take(taps) {
+            let w = if ww != 0.0 { kx / ww } else { *kx };
+            let scaled = w * f64::from(1u32 << PRECISION_BITS);
+            row[x] = if w < 0.0 {
+                (-0.5 + scaled) as i32
+            } else {
+                (0.5 + scaled) as i32
+            };
+        }
+        bounds.push((xmin, taps));
+    }
+    Coefficients {
+        ksize,
+        bounds,
+        weights,
+    }
+}
+
+/// `clip8`: drop the fraction (arithmetic shift = floor) and clamp to u8.
+#[inline]
+fn clip8(acc: i32) -> u8 {
+    (acc >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+const ROUNDING: i32 = 1 << (PRECISION_BITS - 1);
+
+/// Resizes interleaved RGB8 (`width`×`height`) to `out_width`×`out_height` like PIL's
+/// `Image.resize((out_width, out_height), filter)` on an RGB image.
+pub fn resize_rgb8(
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    out_width: usize,
+    out_height: usize,
+    filter: Filter,
+) -> Vec<u8> {
+    assert_eq!(pixels.len(), width * height * 3, "RGB8 buffer of width·height·3 bytes");
+    assert!(
+        width > 0 && height > 0 && out_width > 0 && out_height > 0,
+        "resize sizes are positive"
+    );
+    let need_horizontal = out_width != width;
+    let need_vertical = out_height != height;
+    if !need_horizontal && !need_vertical {
+        return pixels.to_vec();
+    }
+    let vertical = precompute_coeffs(height, out_height, filter);
+    if !need_vertical {
+        return horizontal_pass(pixels, width, 0, height, out_width, filter);
+    }
+    if !need_horizontal {
+        return vertical_pass(pixels, width, 0, &vertical);
+    }
+    // Only the input rows the vertical pass will read.
+    let first_row = vertical.bounds[0].0;
+    let (last_start, last_taps) = vertical.bounds[out_height - 1];
+    let last_row = last_start + last_taps;
+    let temp = horizontal_pass(pixels, width, first_row, last_row, out_width, filter);
+    vertical_pass(&temp, out_width, first_row, &vertical)
+}
+
+/// `ImagingResampleHorizontal_8bpc` over input rows `first_row..last_row`.
+fn horizontal_pass(
+    pixels: &[u8],
+    width: usize,
+    first_row: usize,
+    last_row: usize,
+    out_width: usize,
+    filter: Filter,
+) -> Vec<u8> {
+    let coeffs = precompute_coeffs(width, out_width, filter);
+    let rows = last_row - first_row;
+    let mut out = vec![0u8; rows * out_width * 3];
+    for (row_out, row_in) in out
+        .chunks_exact_mut(out_width * 3)
+        .zip(pixels[first_row * width * 3..].chunks_exact(width * 3))
+    {
+        for (xx, px) in row_out.chunks_exact_mut(3).enumerate() {
+            let (xmin, taps) = coeffs.bounds[xx];
+            let k = &coeffs.weights[xx * coeffs.ksize..xx * coeffs.ksize + taps];
+            let src = &row_in[xmin * 3..(xmin + taps) * 3];
+            let (mut r, mut g, mut b) = (ROUNDING, ROUNDING, ROUNDING);
+            for (w, s) in k.iter().zip(src.chunks_exact(3)) {
+                r += i32::from(s[0]) * w;
+                g += i32::from(s[1]) * w;
+                b += i32::from(s[2]) * w;
+            }
+            px.copy_from_slice(&[clip8(r), clip8(g), clip8(b)]);
+        }
+    }
+    out
+}
+
+/// `ImagingResampleVertical_8bpc`; `row_offset` is the input row that `pixels` starts at. Integer
+/// sums are exact, so accumulating a whole row per tap gives PIL's result in a cache-friendly order.
+fn vertical_pass(pixels: &[u8], width: usize, row_offset: usize, coeffs: &Coefficients) -> Vec<u8> {
+    let stride = width * 3;
+    let mut out = vec![0u8; coeffs.bounds.len() * stride];
+    let mut acc = vec![0i32; stride];
+    for (yy, row_out) in out.chunks_exact_mut(stride).enumerate() {
+        let (ymin, taps) = coeffs.bounds[yy];
+        let k = &coeffs.weights[yy * coeffs.ksize..yy * coeffs.ksize + taps];
+        acc.fill(ROUNDING);
+        for (y, w) in k.iter().enumerate() {
+            let start = (ymin + y - row_offset) * stride;
+            for (a, &s) in acc.iter_mut().zip(&pixels[start..start + stride]) {
+                *a += i32::from(s) * w;
+            }
+        }
+        for (o, &a) in row_out.iter_mut().zip(&acc) {
+            *o = clip8(a);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn coefficients_sum_to_one_in_fixed_point() {
+        for (inp, out) in [(1600, 1596), (900, 896), (168, 392), (7, 3), (1, 56)] {
+            let c = precompute_coeffs(inp, out, Filter::Bicubic);
+            for xx in 0..out {
+                let (_, taps) = c.bounds[xx];
+                let sum: i64 = c.weights[xx * c.ksize..xx * c.ksize + taps]
+                    .iter()
+                    .map(|&w| i64::from(w))
+                    .sum();
+                assert!((sum - (1 << PRECISION_BITS)).abs() <= taps as i64, "{inp}->{out} at {xx}");
+            }
+        }
+    }
+
+    #[test]
+    fn constant_image_stays_constant() {
+        let px: Vec<u8> = [12u8, 200, 99].repeat(5 * 3);
+        let out = resize_rgb8(&px, 5, 3, 56, 28, Filter::Bicubic);
+        assert_eq!(out.len(), 56 * 28 * 3);
+        assert!(out.chunks_exact(3).all(|p| p == [12, 200, 99]));
+    }
+
+    #[test]
+    fn same_size_is_identity() {
+        let px: Vec<u8> = (0..4 * 2 * 3).map(|v| (v * 7) as u8).collect();
+        assert_eq!(resize_rgb8(&px, 4, 2, 4, 2, Filter::Bicubic), px);
+    }
+}
