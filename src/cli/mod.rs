@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+pub mod image_features;
+
 #[derive(Debug, Parser)]
 #[command(name = "echovla", version, about = "Inference server for a user-aware driving VLA")]
 pub struct Cli {
@@ -10,8 +12,13 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-pub enum Command {}
+pub enum Command {
+    /// Preprocess images / frames and run the vision encoder.
+    ImageFeatures(image_features::ImageFeaturesArgs),
+}
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {}
+    match cli.command {
+        Command::ImageFeatures(args) => image_features::run(args),
+    }
 }

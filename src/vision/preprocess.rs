@@ -153,7 +153,7 @@ impl PatchSettings {
         let filter = if cfg.bool("do_resize")?.unwrap_or(true) {
             let code = cfg.int("resample")?.unwrap_or(3);
             Some(Filter::from_pil_code(code).ok_or_else(|| {
-                cfg.invalid("resample", format!("PIL filter {code} is not supported (1–5)"))
+                cfg.invalid("resample", format!("PIL filter {code} is not supported (1–7; NEAREST is not)"))
             })?)
         } else {
             None

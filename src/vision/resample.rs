@@ -3,8 +3,8 @@
 //!
 //! The filter support is scaled by the downscale factor (antialiasing), coefficients are computed in
 //! f64, normalised, then quantised to 22 fractional bits; each pass accumulates in i32 and rounds and
-//! clamps to u8, and the horizontal pass runs first over only the rows the vertical pass reads. With
-//! the same arithmetic the output is bit-identical to PIL's.
+//! clamps to u8; the pass order follows Pillow 13's rule. With the same arithmetic the output is
+//! bit-identical to PIL's.
 
 /// PIL's resampling filters (`PIL.Image.Resampling`), by their integer codes in processor configs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -14,6 +14,8 @@ pub enum Filter {
     Bicubic,
     Box,
     Hamming,
+    Mks2013,
+    Mks2021,
 }
 
 impl Filter {
@@ -25,6 +27,8 @@ impl Filter {
             3 => Some(Filter::Bicubic),
             4 => Some(Filter::Box),
             5 => Some(Filter::Hamming),
+            6 => Some(Filter::Mks2013),
+            7 => Some(Filter::Mks2021),
             _ => None,
         }
     }
@@ -35,6 +39,8 @@ impl Filter {
             Filter::Bilinear | Filter::Hamming => 1.0,
             Filter::Bicubic => 2.0,
             Filter::Lanczos => 3.0,
+            Filter::Mks2013 => 2.5,
+            Filter::Mks2021 => 4.5,
         }
     }
 
@@ -85,7 +91,39 @@ impl Filter {
                     0.0
                 }
             }
+            Filter::Mks2013 => mks_2013(x.abs()),
+            Filter::Mks2021 => mks_2021(x.abs()),
         }
+    }
+}
+
+/// Magic Kernel Sharp 2013 (johncostella.com/magic), as Pillow writes it.
+fn mks_2013(x: f64) -> f64 {
+    if x < 0.5 {
+        17.0 / 16.0 - 7.0 / 4.0 * x.powi(2)
+    } else if x < 1.5 {
+        (1.0 - x) * (7.0 / 4.0 - x)
+    } else if x < 2.5 {
+        -1.0 / 8.0 * (x - 5.0 / 2.0).powi(2)
+    } else {
+        0.0
+    }
+}
+
+/// Magic Kernel Sharp 2021, as Pillow writes it.
+fn mks_2021(x: f64) -> f64 {
+    if x < 0.5 {
+        577.0 / 576.0 - 239.0 / 144.0 * x.powi(2)
+    } else if x < 1.5 {
+        35.0 / 36.0 * (x - 1.0) * (x - 239.0 / 140.0)
+    } else if x < 2.5 {
+        1.0 / 6.0 * (x - 2.0) * (65.0 / 24.0 - x)
+    } else if x < 3.5 {
+        1.0 / 36.0 * (x - 3.0) * (x - 15.0 / 4.0)
+    } else if x < 4.5 {
+        -1.0 / 288.0 * (x - 9.0 / 2.0).powi(2)
+    } else {
+        0.0
     }
 }
 
@@ -183,6 +221,14 @@ pub fn resize_rgb8(
     }
     if !need_horizontal {
         return vertical_pass(pixels, width, 0, &vertical);
+    }
+    // Pillow ≥ 10 runs the vertical pass first when the height shrinks more than twice as much as
+    // the width; the u8 rounding between passes makes the order visible.
+    let (dh, dw) = (height as i64 - out_height as i64, width as i64 - out_width as i64);
+    let horizontal_first = !(dh > 0 && dh > dw * 2);
+    if !horizontal_first {
+        let temp = vertical_pass(pixels, width, 0, &vertical);
+        return horizontal_pass(&temp, width, 0, out_height, out_width, filter);
     }
     // Only the input rows the vertical pass will read.
     let first_row = vertical.bounds[0].0;
