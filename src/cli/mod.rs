@@ -1,7 +1,9 @@
 //! The `echovla` command line: one file per subcommand.
 
+mod audio_features;
 mod common;
 mod generate;
+mod image_features;
 mod inspect;
 
 use clap::{Parser, Subcommand};
@@ -21,11 +23,17 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Generate text from a prompt (or a multimodal conversation file).
     Generate(generate::GenerateArgs),
+    /// Log-mel features (and, with --model, audio embeddings) of a WAV or raw PCM file.
+    AudioFeatures(audio_features::AudioFeaturesArgs),
+    /// Preprocess images / frames and run the vision encoder.
+    ImageFeatures(image_features::ImageFeaturesArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Inspect(args) => inspect::run(args),
         Command::Generate(args) => generate::run(args),
+        Command::AudioFeatures(args) => audio_features::run(args),
+        Command::ImageFeatures(args) => image_features::run(args),
     }
 }
