@@ -2,5 +2,6 @@
 
 pub mod conversation;
 pub mod conversation_file;
+pub mod placeholders;
 pub mod template;
 pub mod tokenizer;
