@@ -42,12 +42,7 @@ pub enum RopeError {
     Malformed(&'static str),
 }
 
-/// Audio tokens produced by `feature_len` mel frames (`_get_feat_extract_output_lengths`).
-pub fn audio_output_len(feature_len: usize) -> usize {
-    let f = feature_len as i64;
-    let n = ((f - 1).div_euclid(2) + 1 - 2).div_euclid(2) + 1;
-    n.max(0) as usize
-}
+pub use super::audio_encoder::output_len as audio_output_len;
 
 /// Positions and the decode delta (`rope_deltas`) of `ids`.
 pub fn rope_index(ids: &[u32], tok: &RopeTokens, inputs: &RopeInputs) -> Result<(Positions3, i64), RopeError> {

@@ -5,22 +5,54 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::audio_encoder::AudioEncoder;
 use super::kv_cache::KvCache;
+use super::rope::RopeTokens;
 use super::text::{Positions3, TextModel};
+use super::vision_encoder::VisionEncoder;
 use crate::config::ThinkerConfig;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ThinkerError {
+    #[error("text decoder: {0}")]
+    Text(#[source] candle_core::Error),
+    #[error(transparent)]
+    Audio(#[from] super::audio_encoder::AudioEncoderError),
+    #[error(transparent)]
+    Vision(#[from] super::vision_encoder::VisionEncoderError),
+}
 
 pub struct Thinker {
     pub text: TextModel,
+    pub audio: AudioEncoder,
+    pub vision: VisionEncoder,
     config: ThinkerConfig,
 }
 
 impl Thinker {
-    /// `vb` rooted at the thinker (see `weights::Checkpoint::var_builder`).
-    pub fn new(config: &ThinkerConfig, vb: VarBuilder) -> Result<Self> {
+    /// `vb` rooted at the thinker (see `weights::Checkpoint::var_builder`): `model.*` + `lm_head`,
+    /// `audio_tower.*`, `visual.*`.
+    pub fn new(config: &ThinkerConfig, vb: VarBuilder) -> std::result::Result<Self, ThinkerError> {
         Ok(Self {
-            text: TextModel::new(&config.text_config, vb)?,
+            text: TextModel::new(&config.text_config, vb.clone()).map_err(ThinkerError::Text)?,
+            audio: AudioEncoder::new(&config.audio_config, vb.pp("audio_tower"))?,
+            vision: VisionEncoder::new(&config.vision_config, vb.pp("visual"))?,
             config: config.clone(),
         })
+    }
+
+    /// The ids and settings of `get_rope_index`.
+    pub fn rope_tokens(&self, vision_start_token_id: u32) -> RopeTokens {
+        RopeTokens {
+            image_token_id: self.config.image_token_index,
+            video_token_id: self.config.video_token_index,
+            audio_token_id: self.config.audio_token_index,
+            vision_start_token_id: self.config.vision_start_token_id.unwrap_or(vision_start_token_id),
+            audio_start_token_id: self.config.audio_start_token_id,
+            spatial_merge_size: self.config.vision_config.spatial_merge_size,
+            position_id_per_seconds: self.config.position_id_per_seconds as i64,
+            seconds_per_chunk: self.config.seconds_per_chunk as i64,
+        }
     }
 
     pub fn config(&self) -> &ThinkerConfig {

@@ -20,11 +20,36 @@ pub enum PipelineError {
     Compute(#[from] candle_core::Error),
     #[error(transparent)]
     Dump(#[from] DumpError),
+    #[error(transparent)]
+    Audio(#[from] crate::audio::wav::AudioError),
+    #[error(transparent)]
+    Resample(#[from] crate::audio::resample::ResampleError),
+    #[error(transparent)]
+    Features(#[from] crate::audio::mel::MelError),
+    #[error(transparent)]
+    Vision(#[from] crate::vision::VisionError),
+    #[error(transparent)]
+    Placeholder(#[from] crate::prompt::placeholders::PlaceholderError),
+    #[error(transparent)]
+    Rope(#[from] crate::model::rope::RopeError),
+    #[error(transparent)]
+    AudioEncoder(#[from] crate::model::audio_encoder::AudioEncoderError),
+    #[error(transparent)]
+    VisionEncoder(#[from] crate::model::vision_encoder::VisionEncoderError),
 }
 
 impl PipelineError {
     /// Whether the request itself was at fault (bad media, bad options) rather than the server.
     pub fn is_client_error(&self) -> bool {
-        matches!(self, PipelineError::InvalidRequest(_))
+        matches!(
+            self,
+            PipelineError::InvalidRequest(_)
+                | PipelineError::Audio(_)
+                | PipelineError::Resample(_)
+                | PipelineError::Features(_)
+                | PipelineError::Vision(_)
+                | PipelineError::Placeholder(_)
+                | PipelineError::Rope(_)
+        )
     }
 }

@@ -2,6 +2,8 @@
 //! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
 
 mod error;
+pub mod media;
+mod multimodal;
 pub mod request;
 pub mod timings;
 
@@ -13,6 +15,7 @@ use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 
 pub use error::PipelineError;
+pub use media::{MediaLimits, Processors};
 pub use timings::Timings;
 
 use crate::dump::Dump;
@@ -32,6 +35,8 @@ pub struct Pipeline {
     pub thinker: Thinker,
     pub tokenizer: Tokenizer,
     pub eos_token_ids: Vec<u32>,
+    pub processors: Processors,
+    pub limits: MediaLimits,
     pub device: Device,
     pub dtype: DType,
 }
@@ -74,12 +79,15 @@ impl Pipeline {
         ckpt.finish_loading()?;
         let tokenizer = Tokenizer::from_model_dir(&ckpt.dir, Some(&ckpt.config.thinker))?;
         let eos_token_ids = eos_ids(&ckpt.dir, &ckpt.config.thinker, &tokenizer)?;
+        let processors = Processors::from_model_dir(&ckpt.dir)?;
         Ok(Self {
             name: model_name(model),
             dir: Some(ckpt.dir.clone()),
             thinker,
             tokenizer,
             eos_token_ids,
+            processors,
+            limits: MediaLimits::default(),
             device: device.clone(),
             dtype: ckpt.dtype,
         })

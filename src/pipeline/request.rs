@@ -55,6 +55,9 @@ pub struct RequestOptions {
     /// Image detail overrides (pixels after resizing).
     pub min_pixels: Option<usize>,
     pub max_pixels: Option<usize>,
+    /// Frame detail overrides for videos.
+    pub video_min_pixels: Option<usize>,
+    pub video_max_pixels: Option<usize>,
 }
 
 /// A driving request: a camera image or frames, a spoken command, optional text.
@@ -72,4 +75,58 @@ pub struct PlanRequest {
     /// Order of the user turn's parts; image (or video), audio, text by default.
     pub order: Option<Vec<PartKind>>,
     pub options: RequestOptions,
+}
+
+/// Reads the files a conversation file refers to.
+pub fn read_conversation_media(
+    messages: Vec<Message<crate::prompt::conversation_file::MediaSource>>,
+) -> Result<Conversation, super::PipelineError> {
+    use crate::prompt::conversation::Part;
+    use crate::prompt::conversation_file::MediaSource;
+    let read = |path: &std::path::Path| -> Result<EncodedMedia, super::PipelineError> {
+        let bytes = std::fs::read(path).map_err(|e| super::PipelineError::File {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        Ok(EncodedMedia {
+            bytes,
+            origin: path.display().to_string(),
+        })
+    };
+    messages
+        .into_iter()
+        .map(|m| {
+            let parts = m
+                .parts
+                .into_iter()
+                .map(|p| {
+                    Ok(match p {
+                        Part::Text(t) => Part::Text(t),
+                        Part::Image(MediaSource::Image(path)) => Part::Image(MediaInput::Image(read(&path)?)),
+                        Part::Audio(MediaSource::Audio(path)) => {
+                            Part::Audio(MediaInput::Audio(AudioInput::Wav(read(&path)?)))
+                        }
+                        Part::Video(MediaSource::Video {
+                            frames,
+                            fps,
+                            audio_track,
+                        }) => Part::Video(MediaInput::Video {
+                            frames: frames.iter().map(|f| read(f)).collect::<Result<_, _>>()?,
+                            fps: fps.unwrap_or(crate::vision::video::DEFAULT_FPS),
+                            audio_track: audio_track
+                                .map(|t| read(&t).map(AudioInput::Wav))
+                                .transpose()?,
+                        }),
+                        other => {
+                            return Err(super::PipelineError::InvalidRequest(format!(
+                                "a {:?} part refers to the wrong kind of media",
+                                other.kind()
+                            )))
+                        }
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok(Message { role: m.role, parts })
+        })
+        .collect()
 }

@@ -1,0 +1,220 @@
+//! A multimodal conversation through the thinker: media → placeholders → encoders → embeddings
+//! scattered at their placeholders (`masked_scatter` in `Qwen2_5OmniThinkerModel.forward`) →
+//! TMRoPE positions → prefill → decode.
+
+use std::ops::ControlFlow;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+
+use super::media::{prepare, PreparedMedia};
+use super::request::{Conversation, RequestOptions};
+use super::{record_prompt, GenerateOutput, Pipeline, PipelineError, Timings};
+use crate::dump::Dump;
+use crate::model::rope::{rope_index, RopeInputs};
+use crate::prompt::placeholders::expand;
+use crate::prompt::template;
+
+/// Encoder outputs of one prompt, each in order of appearance.
+struct Embeddings {
+    audio: Option<Tensor>,
+    image: Option<Tensor>,
+    video: Option<Tensor>,
+}
+
+impl Pipeline {
+    /// Runs a conversation (any mix and order of text, image, audio and video parts).
+    pub fn run(
+        &self,
+        conversation: &Conversation,
+        opts: &RequestOptions,
+        mut dump: Option<&mut Dump>,
+        mut on_text: impl FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<GenerateOutput, PipelineError> {
+        let start = Instant::now();
+        let mut timings = Timings::default();
+        let media = prepare(conversation, &self.processors, &self.limits, opts)?;
+        let rendered = template::render(conversation, &self.tokenizer.names, true);
+        let ids = self.tokenizer.encode(&rendered)?;
+        let cfg = self.thinker.config();
+        let ids = expand(
+            &ids,
+            &self.tokenizer.special,
+            &media.counts,
+            cfg.position_id_per_seconds,
+            cfg.seconds_per_chunk,
+        )?;
+        timings.preprocess_ms = ms(start);
+        if let Some(dump) = dump.as_deref_mut() {
+            record_media(dump, &media)?;
+        }
+        let embeddings = self.encode(&media, &mut timings, dump.as_deref_mut())?;
+        let embeds = self.fuse(&ids, &embeddings)?;
+        let video_grids: Vec<[usize; 3]> = media.videos.iter().map(|v| v.input.grid_thw[0]).collect();
+        let spg: Vec<f64> = media.videos.iter().map(|v| v.second_per_grid).collect();
+        let audio_frames: Vec<usize> = media.audios.iter().map(|a| a.n_frames).collect();
+        let image_grids = media.images.as_ref().map(|i| i.grid_thw.clone()).unwrap_or_default();
+        let (positions, rope_delta) = rope_index(
+            &ids,
+            &self.thinker.rope_tokens(self.tokenizer.special.vision_bos),
+            &RopeInputs {
+                image_grid_thw: &image_grids,
+                video_grid_thw: &video_grids,
+                second_per_grids: &spg,
+                audio_feature_lengths: &audio_frames,
+                use_audio_in_video: media.use_audio_in_video,
+            },
+        )?;
+        let mut cache = self.thinker.text.new_cache();
+        let t = Instant::now();
+        let hidden = self.thinker.prefill(&embeds.unsqueeze(0)?, &positions, &mut cache)?;
+        let first_logits = if let Some(dump) = dump.as_deref_mut() {
+            let logits = self.thinker.text.logits(&hidden)?.squeeze(0)?;
+            record_prompt(dump, &ids, &positions, rope_delta, &logits)?;
+            let l = logits.dim(0)?;
+            logits.narrow(0, l - 1, 1)?.flatten_all()?.to_vec1()?
+        } else {
+            self.thinker.last_logits(&hidden)?
+        };
+        timings.prefill_ms = ms(t);
+        self.decode(&ids, first_logits, &mut cache, rope_delta, &opts.generate, start, timings, dump, &mut on_text)
+    }
+
+    fn encode(
+        &self,
+        media: &PreparedMedia,
+        timings: &mut Timings,
+        mut dump: Option<&mut Dump>,
+    ) -> Result<Embeddings, PipelineError> {
+        let device = &self.device;
+        let t = Instant::now();
+        let audio = if media.audios.is_empty() {
+            None
+        } else {
+            let features = media
+                .audios
+                .iter()
+                .map(|f| f.to_tensor(device))
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let outs = self.thinker.audio.forward_batch(&features)?;
+            Some(Tensor::cat(&outs, 0)?)
+        };
+        timings.audio_encoder_ms = ms(t);
+        let t = Instant::now();
+        let image = match &media.images {
+            Some(images) => Some(self.thinker.vision.forward(&images.to_tensor(device)?.to_dtype(self.dtype)?, &images.grid_thw)?),
+            None => None,
+        };
+        let video = if media.videos.is_empty() {
+            None
+        } else {
+            let outs = media
+                .videos
+                .iter()
+                .map(|v| {
+                    let pixels = v.input.to_tensor(device)?.to_dtype(self.dtype)?;
+                    Ok(self.thinker.vision.forward(&pixels, &v.input.grid_thw)?)
+                })
+                .collect::<Result<Vec<_>, PipelineError>>()?;
+            Some(Tensor::cat(&outs, 0)?)
+        };
+        timings.vision_encoder_ms = ms(t);
+        if let Some(dump) = dump.as_deref_mut() {
+            for (name, t) in [("audio_embeds", &audio), ("image_embeds", &image), ("video_embeds", &video)] {
+                if let Some(t) = t {
+                    dump.put_f32(name, t)?;
+                }
+            }
+        }
+        Ok(Embeddings { audio, image, video })
+    }
+
+    /// Token embeddings with the placeholder rows replaced, in order, by the encoders' rows.
+    fn fuse(&self, ids: &[u32], e: &Embeddings) -> Result<Tensor, PipelineError> {
+        let text = self.thinker.text.embed(ids)?.squeeze(0)?;
+        let special = &self.tokenizer.special;
+        let source = |id: u32| -> Option<(usize, &'static str)> {
+            if id == special.audio_pad {
+                Some((0, "audio"))
+            } else if id == special.image_pad {
+                Some((1, "image"))
+            } else if id == special.video_pad {
+                Some((2, "video"))
+            } else {
+                None
+            }
+        };
+        let tables = [&e.audio, &e.image, &e.video];
+        let mut offsets = [0usize; 3];
+        let mut pieces = Vec::new();
+        let mut i = 0;
+        while i < ids.len() {
+            let kind = source(ids[i]);
+            let mut j = i + 1;
+            while j < ids.len() && source(ids[j]).map(|k| k.0) == kind.map(|k| k.0) {
+                j += 1;
+            }
+            match kind {
+                None => pieces.push(text.narrow(0, i, j - i)?),
+                Some((k, name)) => {
+                    let table = tables[k].as_ref().ok_or_else(|| {
+                        PipelineError::InvalidRequest(format!("{name} placeholder tokens without {name} input"))
+                    })?;
+                    let rows = table.dim(0)?;
+                    if offsets[k] + (j - i) > rows {
+                        return Err(PipelineError::InvalidRequest(format!(
+                            "{name} features and {name} tokens do not match: {rows} rows for more placeholders"
+                        )));
+                    }
+                    pieces.push(table.narrow(0, offsets[k], j - i)?.to_dtype(text.dtype())?);
+                    offsets[k] += j - i;
+                }
+            }
+            i = j;
+        }
+        for (k, name) in ["audio", "image", "video"].iter().enumerate() {
+            if let Some(t) = tables[k] {
+                if t.dim(0)? != offsets[k] {
+                    return Err(PipelineError::InvalidRequest(format!(
+                        "{name} features and {name} tokens do not match: {} rows, {} placeholders",
+                        t.dim(0)?,
+                        offsets[k]
+                    )));
+                }
+            }
+        }
+        Ok(Tensor::cat(&pieces, 0)?)
+    }
+}
+
+/// The preprocessing side of the dump contract.
+fn record_media(dump: &mut Dump, media: &PreparedMedia) -> Result<(), PipelineError> {
+    let cpu = Device::Cpu;
+    if !media.audios.is_empty() {
+        let parts = media
+            .audios
+            .iter()
+            .map(|f| f.to_tensor(&cpu))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        dump.put_f32("input_features", &Tensor::cat(&parts, 1)?)?;
+    }
+    if let Some(images) = &media.images {
+        dump.put_f32("pixel_values", &images.to_tensor(&cpu)?)?;
+        dump.put_i64("image_grid_thw", &images.grid_thw_i64(), &[images.grid_thw.len(), 3])?;
+    }
+    if !media.videos.is_empty() {
+        let pixels = media
+            .videos
+            .iter()
+            .map(|v| v.input.to_tensor(&cpu))
+            .collect::<Result<Vec<_>, _>>()?;
+        dump.put_f32("pixel_values_videos", &Tensor::cat(&pixels, 0)?)?;
+        let grids: Vec<i64> = media.videos.iter().flat_map(|v| v.input.grid_thw_i64()).collect();
+        dump.put_i64("video_grid_thw", &grids, &[media.videos.len(), 3])?;
+    }
+    Ok(())
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
