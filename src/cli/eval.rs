@@ -48,8 +48,8 @@ pub struct EvalArgs {
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let report = match (&args.pred, &args.gt, &args.server, &args.dataset) {
-        (Some(pred), Some(gt), None, None) => from_files(pred, gt, args.convention)?,
-        (None, None, Some(url), Some(dataset)) => from_server(url, dataset, &args)?,
+        (Some(pred), Some(gt), None, None) => report_from_files(pred, gt, args.convention)?,
+        (None, None, Some(url), Some(dataset)) => report_from_server(url, dataset, &args)?,
         _ => bail!("give either --pred and --gt, or --server and --dataset"),
     };
     if args.json {
@@ -72,7 +72,8 @@ fn read(path: &Path) -> anyhow::Result<String> {
     std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
 }
 
-fn from_files(pred: &Path, gt: &Path, convention: Convention) -> anyhow::Result<EvalReport> {
+/// Scores a predictions file against a ground-truth file.
+pub fn report_from_files(pred: &Path, gt: &Path, convention: Convention) -> anyhow::Result<EvalReport> {
     let (pred_name, gt_name) = (pred.display().to_string(), gt.display().to_string());
     let (truths, mut problems) = read_jsonl::<GroundTruth>(&read(gt)?, &gt_name);
     let (predictions, pred_problems) = read_jsonl::<Prediction>(&read(pred)?, &pred_name);
@@ -86,7 +87,8 @@ fn from_files(pred: &Path, gt: &Path, convention: Convention) -> anyhow::Result<
     ))
 }
 
-fn from_server(url: &str, dataset: &Path, args: &EvalArgs) -> anyhow::Result<EvalReport> {
+/// Runs every dataset sample through the server, writes `--results` if asked, and scores the answers.
+pub fn report_from_server(url: &str, dataset: &Path, args: &EvalArgs) -> anyhow::Result<EvalReport> {
     let name = dataset.display().to_string();
     let (samples, mut problems) = read_jsonl::<DatasetSample>(&read(dataset)?, &name);
     let cfg = RemoteConfig {

@@ -1,0 +1,171 @@
+//! `eval --server`: the client against a small axum server on 127.0.0.1:0 that answers canned plans,
+//! with one sample failing at the HTTP level and one whose plan has no trajectory.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::{Multipart, State};
+use axum::http::StatusCode;
+use axum::routing::post;
+use axum::{Json, Router};
+use echovla::cli::eval::{report_from_server, EvalArgs};
+use echovla::plan::eval::Convention;
+use serde_json::{json, Value};
+
+#[derive(Default)]
+struct Counters {
+    in_flight: AtomicUsize,
+    max_in_flight: AtomicUsize,
+    requests: AtomicUsize,
+}
+
+/// Answers by the `prompt` part (the sample's token): "ok*" → a plan offset 0.5 m sideways from the
+/// straight ground truth, "fail" → HTTP 500, "noplan" → a plan with an error and no waypoints.
+async fn plan(State(c): State<Arc<Counters>>, mut form: Multipart) -> (StatusCode, Json<Value>) {
+    let now = c.in_flight.fetch_add(1, Ordering::SeqCst) + 1;
+    c.max_in_flight.fetch_max(now, Ordering::SeqCst);
+    c.requests.fetch_add(1, Ordering::SeqCst);
+    let (mut image, mut audio, mut prompt) = (None, None, String::new());
+    while let Ok(Some(field)) = form.next_field().await {
+        let name = field.name().unwrap_or("").to_string();
+        let bytes = field.bytes().await.unwrap_or_default();
+        match name.as_str() {
+            "image" => image = Some(bytes),
+            "audio" => audio = Some(bytes),
+            "prompt" => prompt = String::from_utf8_lossy(&bytes).into_owned(),
+            _ => {}
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(40)).await;
+    c.in_flight.fetch_sub(1, Ordering::SeqCst);
+    if image.as_deref() != Some(b"IMG".as_slice()) || audio.as_deref() != Some(b"WAV".as_slice()) {
+        return (StatusCode::BAD_REQUEST, Json(json!({"error": "missing image or audio part"})));
+    }
+    match prompt.as_str() {
+        "fail" => (StatusCode::INTERNAL_SERVER_ERROR, Json(json!({"error": "engine crashed"}))),
+        "noplan" => (
+            StatusCode::OK,
+            Json(json!({"text": "I am not sure.", "plan": {"reasoning": "", "warnings": [], "error": "no trajectory field"}})),
+        ),
+        _ => {
+            let waypoints: Vec<Value> = (1..=6)
+                .map(|k| json!({"t": 0.5 * k as f64, "x": k as f64, "y": 0.5}))
+                .collect();
+            (StatusCode::OK, Json(json!({"text": "Trajectory: ...", "plan": {"waypoints": waypoints}})))
+        }
+    }
+}
+
+fn start_server(counters: Arc<Counters>) -> String {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let runtime = tokio::runtime::Runtime::new().expect("a test runtime");
+        runtime.block_on(async move {
+            let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+                .await
+                .expect("a local port");
+            tx.send(listener.local_addr().expect("a bound address"))
+                .expect("the test waits for the address");
+            let app = Router::new().route("/v1/plan", post(plan)).with_state(counters);
+            axum::serve(listener, app).await.expect("the test server runs");
+        });
+    });
+    let addr = rx.recv_timeout(Duration::from_secs(10)).expect("the server starts");
+    format!("http://{addr}")
+}
+
+#[test]
+fn server_samples_are_scored_and_failures_kept() {
+    let counters = Arc::new(Counters::default());
+    let url = start_server(counters.clone());
+    let dir = tempfile::tempdir().expect("a temp dir");
+    std::fs::create_dir(dir.path().join("media")).expect("a media dir");
+    std::fs::write(dir.path().join("media/cam.jpg"), b"IMG").expect("an image file");
+    std::fs::write(dir.path().join("media/cmd.wav"), b"WAV").expect("an audio file");
+    let straight = "[[1,0],[2,0],[3,0],[4,0],[5,0],[6,0]]";
+    let mut lines = Vec::new();
+    for token in ["ok1", "ok2", "fail", "ok3", "noplan", "ok4"] {
+        lines.push(format!(
+            r#"{{"token": "{token}", "image": "media/cam.jpg", "audio": "media/cmd.wav", "prompt": "{token}", "trajectory": {straight}}}"#
+        ));
+    }
+    lines.insert(2, "{broken".into());
+    lines.push(format!(
+        r#"{{"token": "missing", "image": "media/nope.jpg", "audio": "media/cmd.wav", "trajectory": {straight}}}"#
+    ));
+    let dataset = dir.path().join("dataset.jsonl");
+    std::fs::write(&dataset, lines.join("\n") + "\n").expect("a dataset file");
+    let results = dir.path().join("results.jsonl");
+    let args = EvalArgs {
+        pred: None,
+        gt: None,
+        server: Some(url.clone()),
+        dataset: Some(dataset.clone()),
+        concurrency: 2,
+        timeout_s: 30,
+        results: Some(results.clone()),
+        convention: Convention::Uniad,
+        name: "Ours".into(),
+        json: true,
+    };
+    let report = report_from_server(&url, &dataset, &args).expect("the evaluation runs");
+    assert_eq!(report.samples, 4);
+    for v in report.l2.values() {
+        assert!((v.expect("scored") - 0.5).abs() < 1e-12);
+    }
+    assert!(counters.max_in_flight.load(Ordering::SeqCst) <= 2);
+    // Every sample but the unreadable image reached the server.
+    assert_eq!(counters.requests.load(Ordering::SeqCst), 6);
+    let messages: Vec<(Option<usize>, &str)> =
+        report.problems.iter().map(|p| (p.line, p.message.as_str())).collect();
+    let has = |line: usize, text: &str| {
+        messages.iter().any(|(l, m)| *l == Some(line) && m.contains(text))
+    };
+    assert!(has(3, "malformed line"), "{messages:?}");
+    assert!(has(4, "HTTP 500"), "{messages:?}");
+    assert!(has(6, "no trajectory field"), "{messages:?}");
+    assert!(has(8, "cannot read"), "{messages:?}");
+    assert_eq!(report.problems.len(), 4, "{messages:?}");
+    // Per-sample results keep every request, failed or not, in dataset order.
+    let kept: Vec<Value> = std::fs::read_to_string(&results)
+        .expect("results written")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect();
+    let tokens: Vec<&str> = kept.iter().filter_map(|r| r["token"].as_str()).collect();
+    assert_eq!(tokens, ["ok1", "ok2", "fail", "ok3", "noplan", "ok4", "missing"]);
+    assert!(kept[2]["error"].as_str().is_some_and(|e| e.contains("engine crashed")));
+    assert_eq!(kept[0]["waypoints"][5], json!([6.0, 0.5]));
+}
+
+#[test]
+fn unreachable_server_fails_every_sample_visibly() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    std::fs::write(dir.path().join("a.jpg"), b"IMG").expect("an image file");
+    std::fs::write(dir.path().join("a.wav"), b"WAV").expect("an audio file");
+    let dataset = dir.path().join("d.jsonl");
+    std::fs::write(
+        &dataset,
+        r#"{"token": "t", "image": "a.jpg", "audio": "a.wav", "trajectory": [[1,0],[2,0],[3,0],[4,0],[5,0],[6,0]]}"#,
+    )
+    .expect("a dataset file");
+    // Port 9 on loopback (discard) is closed on a test machine: the connection is refused.
+    let url = "http://127.0.0.1:9".to_string();
+    let args = EvalArgs {
+        pred: None,
+        gt: None,
+        server: Some(url.clone()),
+        dataset: Some(dataset.clone()),
+        concurrency: 1,
+        timeout_s: 5,
+        results: None,
+        convention: Convention::Stp3,
+        name: "x".into(),
+        json: false,
+    };
+    let report = report_from_server(&url, &dataset, &args).expect("the evaluation runs");
+    assert_eq!(report.samples, 0);
+    assert_eq!(report.problems.len(), 1);
+    assert!(report.problems[0].message.contains("request to"), "{:?}", report.problems);
+}
