@@ -34,8 +34,22 @@ fn canonical_format() {
     assert_eq!(plan.frame, Frame::XForwardYLeft);
     let w = plan.waypoints.expect("canonical trajectory");
     assert_eq!(w.len(), 6);
-    assert_eq!(w[0], Waypoint { t: 0.5, x: 2.14, y: 0.03 });
-    assert_eq!(w[5], Waypoint { t: 3.0, x: 13.01, y: 5.97 });
+    assert_eq!(
+        w[0],
+        Waypoint {
+            t: 0.5,
+            x: 2.14,
+            y: 0.03
+        }
+    );
+    assert_eq!(
+        w[5],
+        Waypoint {
+            t: 3.0,
+            x: 13.01,
+            y: 5.97
+        }
+    );
 }
 
 #[test]
@@ -135,7 +149,11 @@ fn emotion_synonyms() {
     assert_eq!(plan.emotion, Some(Emotion::Urgent));
     let plan = PlanParser::default().parse("Emotion: ecstatic");
     assert_eq!(plan.emotion, None);
-    assert!(plan.warnings[0].contains("unrecognised emotion"), "{:?}", plan.warnings);
+    assert!(
+        plan.warnings[0].contains("unrecognised emotion"),
+        "{:?}",
+        plan.warnings
+    );
 }
 
 #[test]
@@ -171,12 +189,16 @@ fn several_trajectories_last_complete_wins() {
     assert_eq!(xy(&plan)[0], (1.0, 1.0));
     assert_eq!(plan.error, None);
     assert!(
-        plan.warnings.iter().any(|w| w.starts_with("3 trajectories")),
+        plan.warnings
+            .iter()
+            .any(|w| w.starts_with("3 trajectories")),
         "{:?}",
         plan.warnings
     );
     assert!(
-        plan.warnings.iter().any(|w| w.contains("line 4") && w.contains("not closed")),
+        plan.warnings
+            .iter()
+            .any(|w| w.contains("line 4") && w.contains("not closed")),
         "{:?}",
         plan.warnings
     );
@@ -207,7 +229,11 @@ fn render_canonical_matches_the_documented_example() {
     let plan = PlanParser::default().parse(CANONICAL);
     assert_eq!(render_canonical(&plan).trim_end(), CANONICAL);
     let zero = Plan {
-        waypoints: Some(vec![Waypoint { t: 0.5, x: -0.001, y: 0.004 }]),
+        waypoints: Some(vec![Waypoint {
+            t: 0.5,
+            x: -0.001,
+            y: 0.004,
+        }]),
         ..Plan::default()
     };
     assert_eq!(render_canonical(&zero), "Trajectory: [(+0.00, +0.00)]\n");

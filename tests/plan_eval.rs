@@ -7,7 +7,9 @@
 //! Sample B: prediction offset by (0.3, 0.4) everywhere (L2 0.5), last two waypoints masked; a
 //! certain collision at t = 2.5 s that the mask removes.
 
-use echovla::plan::eval::{evaluate, markdown_table, read_jsonl, Convention, GroundTruth, Prediction};
+use echovla::plan::eval::{
+    evaluate, markdown_table, read_jsonl, Convention, GroundTruth, Prediction,
+};
 
 const GT: &str = r#"{"token": "A", "trajectory": [[1,0],[2,0],[3,0],[4,0],[5,0],[6,0]], "objects": [[], [{"x": 3.0, "y": 0.5, "length": 4.0, "width": 2.0, "yaw": 0.0}], [], [{"x": 4.4, "y": 1.935, "length": 4.0, "width": 2.0, "yaw": 0.0}], [], [{"x": 10.4, "y": 0.0, "length": 2.0, "width": 2.0, "yaw": 0.7853981633974483}]]}
 {"token": "B", "trajectory": [[2,0],[4,0],[6,0],[8,0],[10,0],[12,0]], "mask": [true, true, true, true, false, false], "objects": [[], [], [], [], [{"x": 10.3, "y": 0.4, "length": 4.0, "width": 2.0, "yaw": 0.0}], []]}
@@ -28,7 +30,13 @@ fn run(convention: Convention) -> echovla::plan::eval::EvalReport {
     let (gts, mut problems) = read_jsonl::<GroundTruth>(GT, "gt.jsonl");
     let (preds, pred_problems) = read_jsonl::<Prediction>(PRED, "pred.jsonl");
     problems.extend(pred_problems);
-    evaluate(&preds, &gts, convention, ("pred.jsonl", "gt.jsonl"), problems)
+    evaluate(
+        &preds,
+        &gts,
+        convention,
+        ("pred.jsonl", "gt.jsonl"),
+        problems,
+    )
 }
 
 fn close(actual: Option<f64>, expected: f64) {
@@ -79,9 +87,19 @@ fn problems_have_line_numbers() {
             .any(|(f, l, m)| f == file && *l == Some(line) && m.contains(text))
     };
     assert!(has("pred.jsonl", 3, "malformed line"), "{found:?}");
-    assert!(has("pred.jsonl", 4, "5 predicted waypoints where the ground truth has 6"), "{found:?}");
+    assert!(
+        has(
+            "pred.jsonl",
+            4,
+            "5 predicted waypoints where the ground truth has 6"
+        ),
+        "{found:?}"
+    );
     assert!(has("pred.jsonl", 5, "not in the ground truth"), "{found:?}");
-    assert!(has("pred.jsonl", 6, "duplicate token (first at line 1)"), "{found:?}");
+    assert!(
+        has("pred.jsonl", 6, "duplicate token (first at line 1)"),
+        "{found:?}"
+    );
     // Line 4 of the ground truth is blank: D is on line 5.
     assert!(has("gt.jsonl", 5, "no prediction"), "{found:?}");
     assert_eq!(r.problems.len(), 5, "{found:?}");
@@ -118,7 +136,10 @@ fn report_json_and_table() {
         .lines()
         .find(|l| l.starts_with("| Ours"))
         .expect("a row for the model");
-    assert_eq!(row, "| Ours | 0.40 | 0.45 | 1.20 | 0.68 | 50.00 | 0.00 | 100.00 | 50.00 |");
+    assert_eq!(
+        row,
+        "| Ours | 0.40 | 0.45 | 1.20 | 0.68 | 50.00 | 0.00 | 100.00 | 50.00 |"
+    );
     assert!(table.contains("Convention: uniad"), "{table}");
 }
 

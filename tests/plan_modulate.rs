@@ -13,8 +13,9 @@ fn reference(points: &[[f64; 2]], duration: f64, emotion: Emotion) -> Vec<[f64; 
     let n = points.len();
     let mut length = vec![0.0; n];
     for i in 1..n {
-        let d = ((points[i][0] - points[i - 1][0]).powi(2) + (points[i][1] - points[i - 1][1]).powi(2))
-            .sqrt();
+        let d = ((points[i][0] - points[i - 1][0]).powi(2)
+            + (points[i][1] - points[i - 1][1]).powi(2))
+        .sqrt();
         length[i] = length[i - 1] + d;
     }
     let total = length[n - 1];
@@ -124,7 +125,8 @@ fn noisy_properties() {
         let (points, duration) = random_trajectory(&mut traj_rng);
         for emotion in [Emotion::Urgent, Emotion::Hesitant] {
             let mut noise = StdRng::seed_from_u64(case);
-            let m = modulate(&points, duration, emotion, Some(&mut noise)).expect("valid trajectory");
+            let m =
+                modulate(&points, duration, emotion, Some(&mut noise)).expect("valid trajectory");
             assert_eq!(m.points.len(), points.len());
             assert_eq!(m.points[0], points[0], "case {case}: start moved");
             assert_eq!(m.points.last(), points.last(), "case {case}: end moved");
@@ -138,7 +140,11 @@ fn noisy_properties() {
             assert!(m.distances.windows(2).all(|w| w[0] <= w[1]), "case {case}");
             let total = *m.distances.last().expect("non-empty");
             let v_avg = total / duration;
-            let (lo, hi) = if emotion == Emotion::Urgent { (0.8, 1.5) } else { (0.1, 1.5) };
+            let (lo, hi) = if emotion == Emotion::Urgent {
+                (0.8, 1.5)
+            } else {
+                (0.1, 1.5)
+            };
             if total > 0.0 {
                 for v in &m.speeds {
                     assert!(*v >= lo * v_avg - 1e-12 && *v <= hi * v_avg + 1e-12);
@@ -150,7 +156,9 @@ fn noisy_properties() {
 
 #[test]
 fn seeded_noise_is_reproducible_and_changes_the_result() {
-    let points: Vec<[f64; 2]> = (0..7).map(|i| [i as f64 * 2.0, 0.1 * (i * i) as f64]).collect();
+    let points: Vec<[f64; 2]> = (0..7)
+        .map(|i| [i as f64 * 2.0, 0.1 * (i * i) as f64])
+        .collect();
     let run = |seed: u64| {
         let mut rng = StdRng::seed_from_u64(seed);
         modulate(&points, 3.0, Emotion::Hesitant, Some(&mut rng))

@@ -4,7 +4,9 @@
 #[allow(unused_imports)] // tests/common re-exports helpers this test does not use
 mod common;
 
-use echovla::audio::arousal::{acoustic_arousal, arousal_from_features, ArousalRanges, FeatureRange};
+use echovla::audio::arousal::{
+    acoustic_arousal, arousal_from_features, ArousalRanges, FeatureRange,
+};
 use echovla::audio::augment::{make_variant, VariantParams};
 use echovla::audio::wav::{read_wav_file, AudioLimits};
 use echovla::plan::Emotion;
@@ -23,7 +25,11 @@ fn sine(freq: f64, t: f64) -> f64 {
 
 #[test]
 fn f0_of_a_150_hz_harmonic_tone() {
-    let x = synth(1.0, |t| 0.3 * (1..=6).map(|h| sine(150.0 * h as f64, t) / h as f64).sum::<f64>());
+    let x = synth(1.0, |t| {
+        0.3 * (1..=6)
+            .map(|h| sine(150.0 * h as f64, t) / h as f64)
+            .sum::<f64>()
+    });
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "tone").expect("valid audio");
     assert!((r.f0_hz - 150.0).abs() / 150.0 < 0.02, "{}", r.f0_hz);
     assert!(r.voiced_fraction > 0.95, "{}", r.voiced_fraction);
@@ -32,7 +38,9 @@ fn f0_of_a_150_hz_harmonic_tone() {
 #[test]
 fn centroid_of_a_known_spectrum() {
     // Magnitudes 1, 0.5, 0.25 at 500, 1500, 3000 Hz: centroid (500 + 750 + 750) / 1.75 Hz.
-    let x = synth(1.0, |t| 0.2 * (sine(500.0, t) + 0.5 * sine(1500.0, t) + 0.25 * sine(3000.0, t)));
+    let x = synth(1.0, |t| {
+        0.2 * (sine(500.0, t) + 0.5 * sine(1500.0, t) + 0.25 * sine(3000.0, t))
+    });
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "spectrum").expect("valid audio");
     let expected = 2000.0 / 1.75;
     assert!(
@@ -43,7 +51,11 @@ fn centroid_of_a_known_spectrum() {
     // Off-bin frequencies too: a single 1234 Hz tone.
     let x = synth(1.0, |t| 0.3 * sine(1234.0, t));
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "tone").expect("valid audio");
-    assert!((r.spectral_centroid_hz - 1234.0).abs() / 1234.0 < 0.02, "{}", r.spectral_centroid_hz);
+    assert!(
+        (r.spectral_centroid_hz - 1234.0).abs() / 1234.0 < 0.02,
+        "{}",
+        r.spectral_centroid_hz
+    );
 }
 
 #[test]
@@ -57,14 +69,22 @@ fn tempo_of_a_120_bpm_click_track() {
         }
     });
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "clicks").expect("valid audio");
-    assert!((r.tempo_bpm - 120.0).abs() / 120.0 < 0.03, "{}", r.tempo_bpm);
+    assert!(
+        (r.tempo_bpm - 120.0).abs() / 120.0 < 0.03,
+        "{}",
+        r.tempo_bpm
+    );
 }
 
 #[test]
 fn rms_and_the_formula() {
     let x = synth(1.0, |t| 0.1 * sine(440.0, t));
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "sine").expect("valid audio");
-    assert!((r.rms_energy - 0.1 / 2f64.sqrt()).abs() < 1e-3, "{}", r.rms_energy);
+    assert!(
+        (r.rms_energy - 0.1 / 2f64.sqrt()).abs() < 1e-3,
+        "{}",
+        r.rms_energy
+    );
     assert_eq!(r.arousal, arousal_from_features(&r.normalised));
     assert!((r.normalised.rms - r.rms_energy / 0.2).abs() < 1e-12);
     // Overriding a range changes the normalisation (and so the arousal).
@@ -80,8 +100,11 @@ fn rms_and_the_formula() {
 #[test]
 fn variants_are_ordered_on_recorded_speech() {
     for name in ["turn_left_speed_up.wav", "pull_over.wav"] {
-        let clip = read_wav_file(&common::fixture(&format!("tools/{name}")), &AudioLimits::default())
-            .expect("committed fixture");
+        let clip = read_wav_file(
+            &common::fixture(&format!("tools/{name}")),
+            &AudioLimits::default(),
+        )
+        .expect("committed fixture");
         let ranges = ArousalRanges::default();
         let score = |samples: &[f32]| {
             acoustic_arousal(samples, clip.sample_rate_hz, &ranges, name).expect("valid audio")
@@ -97,8 +120,14 @@ fn variants_are_ordered_on_recorded_speech() {
             "{name}: hesitant {:.3} < original {:.3} < urgent {:.3}",
             h.arousal, original.arousal, u.arousal
         );
-        assert!(u.arousal > original.arousal, "{name}: urgent {u:?} vs {original:?}");
-        assert!(h.arousal < original.arousal, "{name}: hesitant {h:?} vs {original:?}");
+        assert!(
+            u.arousal > original.arousal,
+            "{name}: urgent {u:?} vs {original:?}"
+        );
+        assert!(
+            h.arousal < original.arousal,
+            "{name}: hesitant {h:?} vs {original:?}"
+        );
         // Tempo and pitch change independently: the length follows the tempo, F0 the semitones.
         let len = clip.samples.len() as f64;
         for (v, report) in [(&urgent, &u), (&hesitant, &h)] {
@@ -106,7 +135,10 @@ fn variants_are_ordered_on_recorded_speech() {
             assert!((v.samples.len() as f64 - expected_len).abs() / expected_len < 0.01);
             let ratio = report.f0_hz / original.f0_hz;
             let expected = 2f64.powf(v.params.semitones / 12.0);
-            assert!((ratio / expected - 1.0).abs() < 0.03, "{name}: F0 ratio {ratio} vs {expected}");
+            assert!(
+                (ratio / expected - 1.0).abs() < 0.03,
+                "{name}: F0 ratio {ratio} vs {expected}"
+            );
         }
     }
 }

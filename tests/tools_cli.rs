@@ -11,7 +11,9 @@ use echovla::plan::modulate::modulate;
 use echovla::plan::Emotion;
 
 fn fixture(rel: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(rel)
 }
 
 #[test]
@@ -19,9 +21,20 @@ fn modulate_reads_and_writes_the_documented_json() {
     let dir = tempfile::tempdir().expect("a temp dir");
     let input = dir.path().join("in.json");
     let output = dir.path().join("out.json");
-    let points = [[0.0, 0.0], [2.0, 0.1], [4.1, 0.4], [6.0, 1.0], [7.8, 2.0], [9.5, 3.2], [11.0, 4.8]];
-    std::fs::write(&input, serde_json::json!({"waypoints": points, "duration": 3.0}).to_string())
-        .expect("an input file");
+    let points = [
+        [0.0, 0.0],
+        [2.0, 0.1],
+        [4.1, 0.4],
+        [6.0, 1.0],
+        [7.8, 2.0],
+        [9.5, 3.2],
+        [11.0, 4.8],
+    ];
+    std::fs::write(
+        &input,
+        serde_json::json!({"waypoints": points, "duration": 3.0}).to_string(),
+    )
+    .expect("an input file");
     let run = |no_noise: bool, seed: u64| {
         echovla::cli::modulate::run(ModulateArgs {
             input: input.display().to_string(),
@@ -38,7 +51,10 @@ fn modulate_reads_and_writes_the_documented_json() {
     let expected = modulate(&points, 3.0, Emotion::Hesitant, None).expect("valid");
     // JSON carries the shortest round-trip decimal; serde_json's default parser may be 1 ulp off.
     for (a, b) in clean.waypoints.iter().zip(&expected.points) {
-        assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12, "{a:?} {b:?}");
+        assert!(
+            (a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12,
+            "{a:?} {b:?}"
+        );
     }
     assert_eq!(clean.duration, 3.0);
     assert_eq!(run(false, 5), run(false, 5));
@@ -53,7 +69,10 @@ fn modulate_reads_and_writes_the_documented_json() {
         out: None,
     })
     .expect_err("a negative duration is refused");
-    assert!(format!("{err:#}").contains("duration must be a positive"), "{err:#}");
+    assert!(
+        format!("{err:#}").contains("duration must be a positive"),
+        "{err:#}"
+    );
     std::fs::write(&input, r#"{"points": []}"#).expect("an input file");
     let err = echovla::cli::modulate::run(ModulateArgs {
         input: input.display().to_string(),
@@ -71,12 +90,17 @@ fn eval_from_files_reports_malformed_lines() {
     let dir = tempfile::tempdir().expect("a temp dir");
     let (pred, gt) = (dir.path().join("pred.jsonl"), dir.path().join("gt.jsonl"));
     let line = |token: &str, dy: f64| {
-        format!(r#"{{"token": "{token}", "trajectory": [[1,{dy}],[2,{dy}],[3,{dy}],[4,{dy}],[5,{dy}],[6,{dy}]]}}"#)
+        format!(
+            r#"{{"token": "{token}", "trajectory": [[1,{dy}],[2,{dy}],[3,{dy}],[4,{dy}],[5,{dy}],[6,{dy}]]}}"#
+        )
     };
     std::fs::write(&gt, format!("{}\n{}\n", line("a", 0.0), line("b", 0.0))).expect("gt");
     std::fs::write(
         &pred,
-        format!("{}\n{{\"token\": \"b\", \"trajectory\": 7}}\n[1, 2\n", line("a", 0.3)),
+        format!(
+            "{}\n{{\"token\": \"b\", \"trajectory\": 7}}\n[1, 2\n",
+            line("a", 0.3)
+        ),
     )
     .expect("pred");
     let report = report_from_files(&pred, &gt, Convention::Stp3).expect("the files are read");
@@ -91,7 +115,10 @@ fn eval_from_files_reports_malformed_lines() {
     let gt_name = gt.display().to_string();
     assert!(lines.contains(&(pred_name.clone(), Some(2))), "{lines:?}");
     assert!(lines.contains(&(pred_name, Some(3))), "{lines:?}");
-    assert!(lines.contains(&(gt_name, Some(2))), "b has no readable prediction: {lines:?}");
+    assert!(
+        lines.contains(&(gt_name, Some(2))),
+        "b has no readable prediction: {lines:?}"
+    );
     assert!(report_from_files(&dir.path().join("absent.jsonl"), &gt, Convention::Uniad).is_err());
 }
 
@@ -116,7 +143,10 @@ fn augment_writes_a_variant() {
     assert_eq!(variant.sample_rate_hz, original.sample_rate_hz);
     let ratio = variant.duration_s() / original.duration_s();
     // 1.25× tempo, jittered by ±10 % of its log: between 1.25^-1.1 and 1.25^-0.9.
-    assert!(ratio > 1.25f64.powf(-1.1) - 1e-3 && ratio < 1.25f64.powf(-0.9) + 1e-3, "{ratio}");
+    assert!(
+        ratio > 1.25f64.powf(-1.1) - 1e-3 && ratio < 1.25f64.powf(-0.9) + 1e-3,
+        "{ratio}"
+    );
     let err = echovla::cli::augment::run(AugmentArgs {
         audio,
         emotion: Emotion::Normal,
@@ -143,7 +173,11 @@ fn plot_writes_pngs() {
         r#"{"text": "...", "plan": {"waypoints": [{"t": 0.5, "x": 2.0, "y": 0.0}, {"t": 1.0, "x": 4.5, "y": 0.2}, {"t": 1.5, "x": 7.2, "y": 0.8}]}}"#,
     )
     .expect("a plan");
-    std::fs::write(&gt, r#"{"token": "x", "trajectory": [[2, 0], [4, 0], [6, 0.5]]}"#).expect("gt");
+    std::fs::write(
+        &gt,
+        r#"{"token": "x", "trajectory": [[2, 0], [4, 0], [6, 0.5]]}"#,
+    )
+    .expect("gt");
     std::fs::write(
         &calib,
         r#"{"camera_intrinsic": [[1000, 0, 400], [0, 1000, 225], [0, 0, 1]], "translation": [1.5, 0, 1.5], "rotation": [0.5, -0.5, 0.5, -0.5]}"#,

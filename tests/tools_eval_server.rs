@@ -40,19 +40,30 @@ async fn plan(State(c): State<Arc<Counters>>, mut form: Multipart) -> (StatusCod
     tokio::time::sleep(Duration::from_millis(40)).await;
     c.in_flight.fetch_sub(1, Ordering::SeqCst);
     if image.as_deref() != Some(b"IMG".as_slice()) || audio.as_deref() != Some(b"WAV".as_slice()) {
-        return (StatusCode::BAD_REQUEST, Json(json!({"error": "missing image or audio part"})));
+        return (
+            StatusCode::BAD_REQUEST,
+            Json(json!({"error": "missing image or audio part"})),
+        );
     }
     match prompt.as_str() {
-        "fail" => (StatusCode::INTERNAL_SERVER_ERROR, Json(json!({"error": "engine crashed"}))),
+        "fail" => (
+            StatusCode::INTERNAL_SERVER_ERROR,
+            Json(json!({"error": "engine crashed"})),
+        ),
         "noplan" => (
             StatusCode::OK,
-            Json(json!({"text": "I am not sure.", "plan": {"reasoning": "", "warnings": [], "error": "no trajectory field"}})),
+            Json(
+                json!({"text": "I am not sure.", "plan": {"reasoning": "", "warnings": [], "error": "no trajectory field"}}),
+            ),
         ),
         _ => {
             let waypoints: Vec<Value> = (1..=6)
                 .map(|k| json!({"t": 0.5 * k as f64, "x": k as f64, "y": 0.5}))
                 .collect();
-            (StatusCode::OK, Json(json!({"text": "Trajectory: ...", "plan": {"waypoints": waypoints}})))
+            (
+                StatusCode::OK,
+                Json(json!({"text": "Trajectory: ...", "plan": {"waypoints": waypoints}})),
+            )
         }
     }
 }
@@ -67,11 +78,17 @@ fn start_server(counters: Arc<Counters>) -> String {
                 .expect("a local port");
             tx.send(listener.local_addr().expect("a bound address"))
                 .expect("the test waits for the address");
-            let app = Router::new().route("/v1/plan", post(plan)).with_state(counters);
-            axum::serve(listener, app).await.expect("the test server runs");
+            let app = Router::new()
+                .route("/v1/plan", post(plan))
+                .with_state(counters);
+            axum::serve(listener, app)
+                .await
+                .expect("the test server runs");
         });
     });
-    let addr = rx.recv_timeout(Duration::from_secs(10)).expect("the server starts");
+    let addr = rx
+        .recv_timeout(Duration::from_secs(10))
+        .expect("the server starts");
     format!("http://{addr}")
 }
 
@@ -117,10 +134,15 @@ fn server_samples_are_scored_and_failures_kept() {
     assert!(counters.max_in_flight.load(Ordering::SeqCst) <= 2);
     // Every sample but the unreadable image reached the server.
     assert_eq!(counters.requests.load(Ordering::SeqCst), 6);
-    let messages: Vec<(Option<usize>, &str)> =
-        report.problems.iter().map(|p| (p.line, p.message.as_str())).collect();
+    let messages: Vec<(Option<usize>, &str)> = report
+        .problems
+        .iter()
+        .map(|p| (p.line, p.message.as_str()))
+        .collect();
     let has = |line: usize, text: &str| {
-        messages.iter().any(|(l, m)| *l == Some(line) && m.contains(text))
+        messages
+            .iter()
+            .any(|(l, m)| *l == Some(line) && m.contains(text))
     };
     assert!(has(3, "malformed line"), "{messages:?}");
     assert!(has(4, "HTTP 500"), "{messages:?}");
@@ -134,8 +156,13 @@ fn server_samples_are_scored_and_failures_kept() {
         .map(|l| serde_json::from_str(l).expect("a JSON line"))
         .collect();
     let tokens: Vec<&str> = kept.iter().filter_map(|r| r["token"].as_str()).collect();
-    assert_eq!(tokens, ["ok1", "ok2", "fail", "ok3", "noplan", "ok4", "missing"]);
-    assert!(kept[2]["error"].as_str().is_some_and(|e| e.contains("engine crashed")));
+    assert_eq!(
+        tokens,
+        ["ok1", "ok2", "fail", "ok3", "noplan", "ok4", "missing"]
+    );
+    assert!(kept[2]["error"]
+        .as_str()
+        .is_some_and(|e| e.contains("engine crashed")));
     assert_eq!(kept[0]["waypoints"][5], json!([6.0, 0.5]));
 }
 
@@ -167,5 +194,9 @@ fn unreachable_server_fails_every_sample_visibly() {
     let report = report_from_server(&url, &dataset, &args).expect("the evaluation runs");
     assert_eq!(report.samples, 0);
     assert_eq!(report.problems.len(), 1);
-    assert!(report.problems[0].message.contains("request to"), "{:?}", report.problems);
+    assert!(
+        report.problems[0].message.contains("request to"),
+        "{:?}",
+        report.problems
+    );
 }

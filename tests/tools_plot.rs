@@ -6,18 +6,32 @@ use echovla::plan::Waypoint;
 use image::{Rgb, RgbImage};
 
 fn plan() -> Vec<Waypoint> {
-    [(2.1, 0.0), (4.5, 0.3), (7.0, 1.0), (9.3, 2.2), (11.4, 3.9), (13.0, 6.0)]
-        .iter()
-        .enumerate()
-        .map(|(i, &(x, y))| Waypoint {
-            t: 0.5 * (i + 1) as f64,
-            x,
-            y,
-        })
-        .collect()
+    [
+        (2.1, 0.0),
+        (4.5, 0.3),
+        (7.0, 1.0),
+        (9.3, 2.2),
+        (11.4, 3.9),
+        (13.0, 6.0),
+    ]
+    .iter()
+    .enumerate()
+    .map(|(i, &(x, y))| Waypoint {
+        t: 0.5 * (i + 1) as f64,
+        x,
+        y,
+    })
+    .collect()
 }
 
-const GT: [[f64; 2]; 6] = [[2.0, 0.0], [4.2, 0.1], [6.5, 0.6], [8.8, 1.6], [10.9, 3.1], [12.6, 5.0]];
+const GT: [[f64; 2]; 6] = [
+    [2.0, 0.0],
+    [4.2, 0.1],
+    [6.5, 0.6],
+    [8.8, 1.6],
+    [10.9, 3.1],
+    [12.6, 5.0],
+];
 
 #[test]
 fn speeds_per_waypoint() {
@@ -39,7 +53,10 @@ fn bev_plot_has_content() {
     let white = img.pixels().filter(|p| **p == Rgb([255, 255, 255])).count();
     let total = (640 * 480) as usize;
     // Mostly background, but clearly something drawn.
-    assert!(white > total / 2 && white < total * 97 / 100, "{white} of {total} white");
+    assert!(
+        white > total / 2 && white < total * 97 / 100,
+        "{white} of {total} white"
+    );
     // The ground-truth red and viridis colours of the prediction and the colour bar are present.
     let red = img.pixels().filter(|p| **p == Rgb([220, 50, 50])).count();
     assert!(red > 50, "{red} red pixels");
@@ -47,8 +64,18 @@ fn bev_plot_has_content() {
     assert!(colours.len() > 60, "{} distinct colours", colours.len());
     // The colour bar (right 100 px) spans from dark purple to yellow.
     let bar_column: Vec<[u8; 3]> = (0..480).map(|y| img.get_pixel(590, y).0).collect();
-    assert!(bar_column.iter().any(|c| c[2] > c[1] && c[0] > 40 && c[1] < 40), "no purple");
-    assert!(bar_column.iter().any(|c| c[0] > 200 && c[1] > 200 && c[2] < 80), "no yellow");
+    assert!(
+        bar_column
+            .iter()
+            .any(|c| c[2] > c[1] && c[0] > 40 && c[1] < 40),
+        "no purple"
+    );
+    assert!(
+        bar_column
+            .iter()
+            .any(|c| c[0] > 200 && c[1] > 200 && c[2] < 80),
+        "no yellow"
+    );
     let dir = tempfile::tempdir().expect("a temp dir");
     let path = dir.path().join("plot.png");
     save_png(&img, &path).expect("a PNG");
@@ -89,8 +116,15 @@ fn camera_overlay_draws_at_the_projected_points() {
     };
     let out = render_on_camera(&camera, &input, &calib).expect("an overlay");
     assert_eq!(out.dimensions(), (1600, 900));
-    let changed = out.pixels().zip(camera.pixels()).filter(|(a, b)| a != b).count();
-    assert!(changed > 500 && changed < 1600 * 900 / 10, "{changed} pixels changed");
+    let changed = out
+        .pixels()
+        .zip(camera.pixels())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(
+        changed > 500 && changed < 1600 * 900 / 10,
+        "{changed} pixels changed"
+    );
     let mut inside = 0;
     for w in &predicted {
         let (u, v) = calib.project([w.x, w.y, 0.0]).expect("waypoints are ahead");
@@ -103,8 +137,16 @@ fn camera_overlay_draws_at_the_projected_points() {
     }
     assert!(inside >= 3, "{inside} waypoints in view");
     if let Ok(dir) = std::env::var("ECHOVLA_PLOT_DIR") {
-        let input = PlotInput { ground_truth: Some(&GT), predicted: &predicted, title: "test plan".into() };
+        let input = PlotInput {
+            ground_truth: Some(&GT),
+            predicted: &predicted,
+            title: "test plan".into(),
+        };
         save_png(&out, &std::path::Path::new(&dir).join("camera.png")).expect("a PNG");
-        save_png(&render_bev(&input, 640, 480).expect("a plot"), &std::path::Path::new(&dir).join("bev.png")).expect("a PNG");
+        save_png(
+            &render_bev(&input, 640, 480).expect("a plot"),
+            &std::path::Path::new(&dir).join("bev.png"),
+        )
+        .expect("a PNG");
     }
 }

@@ -27,7 +27,11 @@ pub enum ArousalError {
     #[error("{origin}: sample rate {rate_hz} Hz is too low for pitch analysis (at least 4000 Hz)")]
     SampleRate { origin: String, rate_hz: u32 },
     #[error("arousal range {name}: [{lo}, {hi}] is not an increasing pair of finite numbers")]
-    Range { name: &'static str, lo: f64, hi: f64 },
+    Range {
+        name: &'static str,
+        lo: f64,
+        hi: f64,
+    },
 }
 
 /// A normalisation range `[lo, hi]` for one feature.
@@ -175,7 +179,9 @@ pub fn acoustic_arousal(
     let normalised = NormalisedFeatures {
         rms: ranges.rms.normalise(rms_energy),
         f0: ranges.f0_hz.normalise(or_lo(f0_hz, ranges.f0_hz)),
-        tempo: ranges.tempo_bpm.normalise(or_lo(tempo_bpm, ranges.tempo_bpm)),
+        tempo: ranges
+            .tempo_bpm
+            .normalise(or_lo(tempo_bpm, ranges.tempo_bpm)),
         centroid: ranges.centroid_hz.normalise(spectral_centroid_hz),
     };
     Ok(ArousalReport {

@@ -42,11 +42,7 @@ pub fn onset_envelope(samples: &[f32], sample_rate_hz: u32, hop_s: f64) -> (Vec<
     let envelope = log
         .windows(2)
         .map(|w| {
-            let rise: f64 = w[1]
-                .iter()
-                .zip(&w[0])
-                .map(|(b, a)| (b - a).max(0.0))
-                .sum();
+            let rise: f64 = w[1].iter().zip(&w[0]).map(|(b, a)| (b - a).max(0.0)).sum();
             rise / w[1].len() as f64
         })
         .collect();
@@ -121,7 +117,8 @@ mod tests {
             for j in 0..click.min(n - start) {
                 let t = j as f64 / sr as f64;
                 x[start + j] = ((2.0 * std::f64::consts::PI * 1000.0 * t).sin()
-                    * (-(j as f64) / (click as f64 / 4.0)).exp()) as f32
+                    * (-(j as f64) / (click as f64 / 4.0)).exp())
+                    as f32
                     * 0.8;
             }
             k += period;
@@ -132,8 +129,12 @@ mod tests {
     #[test]
     fn click_tracks() {
         for bpm in [90.0, 120.0, 150.0] {
-            let est = estimate_tempo(&click_track(bpm, 16_000, 12.0), 16_000, &TempoConfig::default())
-                .expect("a click track has a tempo");
+            let est = estimate_tempo(
+                &click_track(bpm, 16_000, 12.0),
+                16_000,
+                &TempoConfig::default(),
+            )
+            .expect("a click track has a tempo");
             assert!((est - bpm).abs() / bpm < 0.03, "{bpm}: {est}");
         }
     }
@@ -144,6 +145,9 @@ mod tests {
             estimate_tempo(&vec![0.0; 32_000], 16_000, &TempoConfig::default()),
             None
         );
-        assert_eq!(estimate_tempo(&[0.1; 10], 16_000, &TempoConfig::default()), None);
+        assert_eq!(
+            estimate_tempo(&[0.1; 10], 16_000, &TempoConfig::default()),
+            None
+        );
     }
 }

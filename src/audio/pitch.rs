@@ -79,10 +79,10 @@ fn difference(frame: &[f32], window: usize, out: &mut [f64]) {
 fn cumulative_mean_normalise(d: &mut [f64]) {
     let mut running = 0.0;
     d[0] = 1.0;
-    for tau in 1..d.len() {
-        running += d[tau];
-        d[tau] = if running > 0.0 {
-            d[tau] * tau as f64 / running
+    for (tau, v) in d.iter_mut().enumerate().skip(1) {
+        running += *v;
+        *v = if running > 0.0 {
+            *v * tau as f64 / running
         } else {
             1.0
         };

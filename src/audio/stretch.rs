@@ -152,7 +152,10 @@ mod tests {
     }
 
     fn median_f0(x: &[f32], sr: u32) -> f64 {
-        let mut f: Vec<f64> = yin_track(x, sr, &YinConfig::default()).into_iter().flatten().collect();
+        let mut f: Vec<f64> = yin_track(x, sr, &YinConfig::default())
+            .into_iter()
+            .flatten()
+            .collect();
         f.sort_by(f64::total_cmp);
         f[f.len() / 2]
     }
@@ -175,7 +178,11 @@ mod tests {
         let x = tone(200.0, sr, 1.0);
         let ratio = 2f64.powf(3.0 / 12.0);
         let y = change_tempo_and_pitch(&x, sr, 1.0, ratio, &WsolaConfig::default());
-        assert!((y.len() as f64 - x.len() as f64).abs() <= 2.0, "{}", y.len());
+        assert!(
+            (y.len() as f64 - x.len() as f64).abs() <= 2.0,
+            "{}",
+            y.len()
+        );
         let f0 = median_f0(&y[1600..y.len() - 1600], sr);
         assert!((f0 / 200.0 - ratio).abs() < 0.01, "{f0}");
     }

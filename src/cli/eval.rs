@@ -61,7 +61,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         print!("{}", markdown_table(&[(&args.name, &report)]));
         for p in &report.problems {
             let line = p.line.map_or(String::new(), |l| format!(":{l}"));
-            let token = p.token.as_deref().map_or(String::new(), |t| format!(" [{t}]"));
+            let token = p
+                .token
+                .as_deref()
+                .map_or(String::new(), |t| format!(" [{t}]"));
             eprintln!("{}{line}{token}: {}", p.file, p.message);
         }
     }
@@ -73,7 +76,11 @@ fn read(path: &Path) -> anyhow::Result<String> {
 }
 
 /// Scores a predictions file against a ground-truth file.
-pub fn report_from_files(pred: &Path, gt: &Path, convention: Convention) -> anyhow::Result<EvalReport> {
+pub fn report_from_files(
+    pred: &Path,
+    gt: &Path,
+    convention: Convention,
+) -> anyhow::Result<EvalReport> {
     let (pred_name, gt_name) = (pred.display().to_string(), gt.display().to_string());
     let (truths, mut problems) = read_jsonl::<GroundTruth>(&read(gt)?, &gt_name);
     let (predictions, pred_problems) = read_jsonl::<Prediction>(&read(pred)?, &pred_name);
@@ -88,7 +95,11 @@ pub fn report_from_files(pred: &Path, gt: &Path, convention: Convention) -> anyh
 }
 
 /// Runs every dataset sample through the server, writes `--results` if asked, and scores the answers.
-pub fn report_from_server(url: &str, dataset: &Path, args: &EvalArgs) -> anyhow::Result<EvalReport> {
+pub fn report_from_server(
+    url: &str,
+    dataset: &Path,
+    args: &EvalArgs,
+) -> anyhow::Result<EvalReport> {
     let name = dataset.display().to_string();
     let (samples, mut problems) = read_jsonl::<DatasetSample>(&read(dataset)?, &name);
     let cfg = RemoteConfig {
@@ -138,7 +149,13 @@ pub fn report_from_server(url: &str, dataset: &Path, args: &EvalArgs) -> anyhow:
         }
     }
     // A failed sample is reported once, as the server problem, not again as "no prediction".
-    let mut report = evaluate(&predictions, &truths, args.convention, (&name, &name), problems);
+    let mut report = evaluate(
+        &predictions,
+        &truths,
+        args.convention,
+        (&name, &name),
+        problems,
+    );
     let failed: Vec<&str> = results
         .iter()
         .filter(|r| r.error.is_some())

@@ -9,7 +9,11 @@ pub mod modulate;
 pub mod plot;
 
 #[derive(Debug, Parser)]
-#[command(name = "echovla", version, about = "Inference server for a user-aware driving VLA")]
+#[command(
+    name = "echovla",
+    version,
+    about = "Inference server for a user-aware driving VLA"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

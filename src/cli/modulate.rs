@@ -63,9 +63,8 @@ pub fn run(args: ModulateArgs) -> anyhow::Result<()> {
     };
     let json = serde_json::to_string(&output).context("serialising the trajectory")?;
     match &args.out {
-        Some(path) => {
-            std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))?
-        }
+        Some(path) => std::fs::write(path, json + "\n")
+            .with_context(|| format!("writing {}", path.display()))?,
         None => println!("{json}"),
     }
     Ok(())

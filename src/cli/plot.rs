@@ -58,7 +58,10 @@ pub fn run(args: PlotArgs) -> anyhow::Result<()> {
     if let (Some(image), Some(calibration)) = (&args.image, &args.calibration) {
         let calib = CameraCalibration::from_file(calibration)?;
         let overlay = render_on_camera(&read_image(image)?, &input, &calib)?;
-        let out = args.camera_out.clone().unwrap_or_else(|| camera_path(&args.out));
+        let out = args
+            .camera_out
+            .clone()
+            .unwrap_or_else(|| camera_path(&args.out));
         save_png(&overlay, &out)?;
         eprintln!("wrote {}", out.display());
     }
@@ -66,13 +69,16 @@ pub fn run(args: PlotArgs) -> anyhow::Result<()> {
 }
 
 fn camera_path(out: &Path) -> PathBuf {
-    let stem = out.file_stem().map_or_else(|| "plot".into(), |s| s.to_string_lossy().into_owned());
+    let stem = out
+        .file_stem()
+        .map_or_else(|| "plot".into(), |s| s.to_string_lossy().into_owned());
     out.with_file_name(format!("{stem}_camera.png"))
 }
 
 /// Reads any of the trajectory shapes in the module docs.
 pub fn read_trajectory(path: &Path) -> anyhow::Result<Vec<Waypoint>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let value: Value =
         serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
     waypoints_from_json(&value).with_context(|| format!("{}: no trajectory", path.display()))
@@ -92,19 +98,22 @@ pub fn waypoints_from_json(value: &Value) -> anyhow::Result<Vec<Waypoint>> {
             .iter()
             .enumerate()
             .map(|(i, w)| {
-                serde_json::from_value::<Waypoint>(w.clone())
-                    .with_context(|| format!("waypoint {}: expected {{\"t\", \"x\", \"y\"}}", i + 1))
+                serde_json::from_value::<Waypoint>(w.clone()).with_context(|| {
+                    format!("waypoint {}: expected {{\"t\", \"x\", \"y\"}}", i + 1)
+                })
             })
             .collect();
     }
-    let points: Vec<[f64; 2]> = serde_json::from_value(Value::Array(list.clone()))
-        .context("expected [[x, y], ...]")?;
+    let points: Vec<[f64; 2]> =
+        serde_json::from_value(Value::Array(list.clone())).context("expected [[x, y], ...]")?;
     let times: Vec<f64> = match value.get("duration").and_then(Value::as_f64) {
         Some(duration) if points.len() > 1 => (0..points.len())
             .map(|i| duration * i as f64 / (points.len() - 1) as f64)
             .collect(),
         Some(_) => vec![0.0; points.len()],
-        None => (1..=points.len()).map(|k| WAYPOINT_SPACING_S * k as f64).collect(),
+        None => (1..=points.len())
+            .map(|k| WAYPOINT_SPACING_S * k as f64)
+            .collect(),
     };
     if points.is_empty() {
         bail!("the trajectory is empty");
@@ -112,6 +121,10 @@ pub fn waypoints_from_json(value: &Value) -> anyhow::Result<Vec<Waypoint>> {
     Ok(points
         .iter()
         .zip(times)
-        .map(|(p, t)| Waypoint { t, x: p[0], y: p[1] })
+        .map(|(p, t)| Waypoint {
+            t,
+            x: p[0],
+            y: p[1],
+        })
         .collect())
 }

@@ -58,9 +58,21 @@ impl CameraCalibration {
     fn rotation_matrix(&self) -> [[f64; 3]; 3] {
         let [w, x, y, z] = self.rotation;
         [
-            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
-            [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
-            [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+            [
+                1.0 - 2.0 * (y * y + z * z),
+                2.0 * (x * y - z * w),
+                2.0 * (x * z + y * w),
+            ],
+            [
+                2.0 * (x * y + z * w),
+                1.0 - 2.0 * (x * x + z * z),
+                2.0 * (y * z - x * w),
+            ],
+            [
+                2.0 * (x * z - y * w),
+                2.0 * (y * z + x * w),
+                1.0 - 2.0 * (x * x + y * y),
+            ],
         ]
     }
 
@@ -105,10 +117,17 @@ mod tests {
     fn projects_ground_points() {
         let cam = front_camera();
         // 10 m ahead of the camera on the ground: centred horizontally, 1.5 m below the axis.
-        let (u, v) = cam.project([11.5, 0.0, 0.0]).expect("in front of the camera");
-        assert!((u - 800.0).abs() < 1e-9 && (v - 600.0).abs() < 1e-9, "{u} {v}");
+        let (u, v) = cam
+            .project([11.5, 0.0, 0.0])
+            .expect("in front of the camera");
+        assert!(
+            (u - 800.0).abs() < 1e-9 && (v - 600.0).abs() < 1e-9,
+            "{u} {v}"
+        );
         // A point to the left appears left of the centre.
-        let (u, _) = cam.project([11.5, 2.0, 0.0]).expect("in front of the camera");
+        let (u, _) = cam
+            .project([11.5, 2.0, 0.0])
+            .expect("in front of the camera");
         assert!((u - 600.0).abs() < 1e-9, "{u}");
         assert_eq!(cam.project([0.0, 0.0, 0.0]), None);
     }

@@ -148,7 +148,12 @@ impl PlanParser {
         plan
     }
 
-    fn read_emotion(&self, value: &str, line: usize, warnings: &mut Vec<String>) -> Option<Emotion> {
+    fn read_emotion(
+        &self,
+        value: &str,
+        line: usize,
+        warnings: &mut Vec<String>,
+    ) -> Option<Emotion> {
         let found = value
             .split(|c: char| !c.is_ascii_alphabetic())
             .find_map(Emotion::from_word);
@@ -279,9 +284,7 @@ fn read_arousal(value: &str, line: usize, warnings: &mut Vec<String>) -> Option<
             if (0.0..=1.0).contains(&v) {
                 Some(v)
             } else {
-                warnings.push(format!(
-                    "line {line}: arousal {v} outside [0, 1], clamped"
-                ));
+                warnings.push(format!("line {line}: arousal {v} outside [0, 1], clamped"));
                 Some(v.clamp(0.0, 1.0))
             }
         }

@@ -35,7 +35,9 @@ impl std::str::FromStr for Convention {
         match s.to_ascii_lowercase().as_str() {
             "uniad" => Ok(Convention::Uniad),
             "stp3" | "st-p3" | "vad" => Ok(Convention::Stp3),
-            other => Err(format!("unknown convention {other:?} (expected uniad or stp3)")),
+            other => Err(format!(
+                "unknown convention {other:?} (expected uniad or stp3)"
+            )),
         }
     }
 }
@@ -177,7 +179,11 @@ pub fn evaluate(
     let collision_rows: Vec<Vec<Option<f64>>> = scored
         .iter()
         .filter_map(|m| m.collided.as_ref())
-        .map(|c| c.iter().map(|v| v.map(|hit| if hit { 100.0 } else { 0.0 })).collect())
+        .map(|c| {
+            c.iter()
+                .map(|v| v.map(|hit| if hit { 100.0 } else { 0.0 }))
+                .collect()
+        })
         .collect();
     let collision_refs: Vec<&[Option<f64>]> = collision_rows.iter().map(Vec::as_slice).collect();
     EvalReport {
@@ -226,7 +232,11 @@ fn sample_metrics(pred: &Prediction, gt: &GroundTruth) -> Result<SampleMetrics, 
             pred.trajectory.len()
         ));
     }
-    if let Some(p) = pred.trajectory.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
+    if let Some(p) = pred
+        .trajectory
+        .iter()
+        .position(|p| !(p[0].is_finite() && p[1].is_finite()))
+    {
         return Err(format!("predicted waypoint {} is not finite", p + 1));
     }
     let mask = match &gt.mask {

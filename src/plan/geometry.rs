@@ -47,14 +47,11 @@ impl OrientedBox {
     /// only touch along an edge or at a corner do not count: a collision needs overlapping area.
     pub fn intersects(&self, other: &OrientedBox) -> bool {
         let (a, b) = (self.corners(), other.corners());
-        self.axes()
-            .into_iter()
-            .chain(other.axes())
-            .all(|axis| {
-                let (a_lo, a_hi) = project(&a, axis);
-                let (b_lo, b_hi) = project(&b, axis);
-                a_lo < b_hi && b_lo < a_hi
-            })
+        self.axes().into_iter().chain(other.axes()).all(|axis| {
+            let (a_lo, a_hi) = project(&a, axis);
+            let (b_lo, b_hi) = project(&b, axis);
+            a_lo < b_hi && b_lo < a_hi
+        })
     }
 }
 
@@ -62,7 +59,9 @@ fn project(corners: &[[f64; 2]; 4], axis: [f64; 2]) -> (f64, f64) {
     corners
         .iter()
         .map(|p| p[0] * axis[0] + p[1] * axis[1])
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| (lo.min(d), hi.max(d)))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| {
+            (lo.min(d), hi.max(d))
+        })
 }
 
 /// Heading at each waypoint along the path from the previous one, the first from the origin (the
@@ -123,7 +122,12 @@ mod tests {
     #[test]
     fn headings() {
         let h = path_headings(&[[1.0, 0.0], [1.0, 1.0], [1.0, 1.0], [0.0, 1.0]]);
-        let expected = [0.0, std::f64::consts::FRAC_PI_2, std::f64::consts::FRAC_PI_2, std::f64::consts::PI];
+        let expected = [
+            0.0,
+            std::f64::consts::FRAC_PI_2,
+            std::f64::consts::FRAC_PI_2,
+            std::f64::consts::PI,
+        ];
         for (a, b) in h.iter().zip(expected) {
             assert!((a - b).abs() < 1e-12);
         }

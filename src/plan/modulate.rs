@@ -120,7 +120,12 @@ pub fn cumulative_length(points: &[[f64; 2]]) -> Vec<f64> {
 }
 
 /// v_e(t_i) with noise, hesitation and clipping (step 3).
-fn speed_profile(times: &[f64], v_avg: f64, emotion: Emotion, rng: Option<&mut StdRng>) -> Vec<f64> {
+fn speed_profile(
+    times: &[f64],
+    v_avg: f64,
+    emotion: Emotion,
+    rng: Option<&mut StdRng>,
+) -> Vec<f64> {
     let (gain, rate, sigma, lo, hi) = match emotion {
         Emotion::Urgent => (1.6, 2.0, 0.03, 0.8, 1.5),
         Emotion::Hesitant => (1.2, 1.0, 0.05, 0.1, 1.5),
@@ -198,12 +203,18 @@ mod tests {
         let m = modulate(&still, 3.0, Emotion::Hesitant, None).expect("stationary is valid");
         assert_eq!(m.points, still.to_vec());
         let one = [[1.0, 2.0]];
-        assert_eq!(modulate(&one, 3.0, Emotion::Urgent, None).map(|m| m.points), Ok(one.to_vec()));
+        assert_eq!(
+            modulate(&one, 3.0, Emotion::Urgent, None).map(|m| m.points),
+            Ok(one.to_vec())
+        );
         let repeated = [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [1.0, 0.0], [2.0, 0.0]];
         let m = modulate(&repeated, 2.0, Emotion::Urgent, None).expect("repeated points are valid");
         assert!(m.points.iter().all(|p| p[0].is_finite() && p[1] == 0.0));
         assert_eq!(m.points[4], [2.0, 0.0]);
-        assert_eq!(modulate(&[], 1.0, Emotion::Urgent, None), Err(ModulateError::Empty));
+        assert_eq!(
+            modulate(&[], 1.0, Emotion::Urgent, None),
+            Err(ModulateError::Empty)
+        );
         assert_eq!(
             modulate(&one, 0.0, Emotion::Urgent, None),
             Err(ModulateError::Duration(0.0))

@@ -175,7 +175,9 @@ pub fn render_bev(input: &PlotInput, width: u32, height: u32) -> Result<RgbImage
             )))
             .map_err(draw_err)?;
         if !gt.is_empty() {
-            let line: Vec<(f64, f64)> = std::iter::once((0.0, 0.0)).chain(gt.iter().copied()).collect();
+            let line: Vec<(f64, f64)> = std::iter::once((0.0, 0.0))
+                .chain(gt.iter().copied())
+                .collect();
             let gt_series = chart
                 .draw_series(LineSeries::new(line, RGBColor(220, 50, 50).stroke_width(2)))
                 .map_err(draw_err)?;
@@ -197,7 +199,11 @@ pub fn render_bev(input: &PlotInput, width: u32, height: u32) -> Result<RgbImage
             prev = p;
         }
         let points = chart
-            .draw_series(pred.iter().zip(&speeds).map(|(&p, &v)| Circle::new(p, 6, colour(v).filled())))
+            .draw_series(
+                pred.iter()
+                    .zip(&speeds)
+                    .map(|(&p, &v)| Circle::new(p, 6, colour(v).filled())),
+            )
             .map_err(draw_err)?;
         if text {
             let top = colour(vmax);
@@ -251,7 +257,10 @@ fn draw_colour_bar<DB: DrawingBackend>(
         .draw_series((0..steps).map(|i| {
             let a = vmin + (vmax - vmin) * i as f64 / steps as f64;
             let b = vmin + (vmax - vmin) * (i + 1) as f64 / steps as f64;
-            Rectangle::new([(0.0, a), (1.0, b)], ViridisRGB::get_color_normalized(a, vmin, vmax).filled())
+            Rectangle::new(
+                [(0.0, a), (1.0, b)],
+                ViridisRGB::get_color_normalized(a, vmin, vmax).filled(),
+            )
         }))
         .map_err(draw_err)?;
     let mut mesh = chart.configure_mesh();
@@ -286,14 +295,15 @@ pub fn render_on_camera(
         let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
         let size = (width as f64, height as f64);
         let project = |x: f64, y: f64| calib.project([x, y, 0.0]);
-        let segment = |a: Option<(f64, f64)>, b: Option<(f64, f64)>, style: ShapeStyle| {
-            match (a, b) {
-                (Some(a), Some(b)) => match clip_segment(a, b, size) {
-                    Some((a, b)) => root.draw(&PathElement::new(vec![a, b], style)).map_err(draw_err),
-                    None => Ok(()),
-                },
-                _ => Ok(()),
-            }
+        let segment = |a: Option<(f64, f64)>, b: Option<(f64, f64)>, style: ShapeStyle| match (a, b)
+        {
+            (Some(a), Some(b)) => match clip_segment(a, b, size) {
+                Some((a, b)) => root
+                    .draw(&PathElement::new(vec![a, b], style))
+                    .map_err(draw_err),
+                None => Ok(()),
+            },
+            _ => Ok(()),
         };
         let red = RGBColor(220, 50, 50);
         if let Some(gt) = input.ground_truth {
@@ -302,7 +312,8 @@ pub fn render_on_camera(
                 segment(w[0], w[1], red.stroke_width(3))?;
             }
             for p in pixels.iter().flatten().filter_map(|&p| inside(p, size)) {
-                root.draw(&Cross::new(p, 6, red.stroke_width(2))).map_err(draw_err)?;
+                root.draw(&Cross::new(p, 6, red.stroke_width(2)))
+                    .map_err(draw_err)?;
             }
         }
         let mut prev = project(0.0, 0.0);
@@ -311,7 +322,8 @@ pub fn render_on_camera(
             let p = project(w.x, w.y);
             segment(prev, p, colour.stroke_width(5))?;
             if let Some(b) = p.and_then(|p| inside(p, size)) {
-                root.draw(&Circle::new(b, 7, colour.filled())).map_err(draw_err)?;
+                root.draw(&Circle::new(b, 7, colour.filled()))
+                    .map_err(draw_err)?;
             }
             prev = p;
         }
@@ -334,7 +346,12 @@ fn clip_segment(
 ) -> Option<((i32, i32), (i32, i32))> {
     let (dx, dy) = (b.0 - a.0, b.1 - a.1);
     let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for (p, q) in [(-dx, a.0), (dx, w - 1.0 - a.0), (-dy, a.1), (dy, h - 1.0 - a.1)] {
+    for (p, q) in [
+        (-dx, a.0),
+        (dx, w - 1.0 - a.0),
+        (-dy, a.1),
+        (dy, h - 1.0 - a.1),
+    ] {
         if p == 0.0 {
             if q < 0.0 {
                 return None;

@@ -27,7 +27,12 @@ impl std::fmt::Display for ListError {
             ),
             ListError::Empty => f.write_str("the trajectory list is empty"),
             ListError::Unreadable { bad, total } => {
-                write!(f, "{} of {total} waypoints unreadable: {}", bad.len(), bad.join("; "))
+                write!(
+                    f,
+                    "{} of {total} waypoints unreadable: {}",
+                    bad.len(),
+                    bad.join("; ")
+                )
             }
         }
     }
@@ -59,12 +64,12 @@ pub fn parse_points(text: &str) -> Result<Vec<(f64, f64)>, ListError> {
         .or_else(|| text.find('('))
         .ok_or(ListError::NoList)?;
     let rest = &text[start..];
-    let body = if rest.starts_with('[') {
+    let body = if let Some(inner) = rest.strip_prefix('[') {
         match closing(rest) {
             Some(end) => &rest[1..end],
             None => {
                 return Err(ListError::Unclosed {
-                    items: split_top(&rest[1..]).len(),
+                    items: split_top(inner).len(),
                 })
             }
         }
@@ -143,7 +148,8 @@ fn split_top(s: &str) -> Vec<&str> {
 
 /// A bare word such as OmniDrive's `PT` marker: no digits, no brackets.
 fn is_marker(item: &str) -> bool {
-    item.chars().all(|c| c.is_ascii_alphabetic() || c == '_' || c == '<' || c == '>')
+    item.chars()
+        .all(|c| c.is_ascii_alphabetic() || c == '_' || c == '<' || c == '>')
 }
 
 fn parse_item(item: &str) -> Result<(f64, f64), String> {
@@ -164,7 +170,10 @@ fn parse_item(item: &str) -> Result<(f64, f64), String> {
     let values: Vec<&str> = inner.split(',').map(str::trim).collect();
     // (x, y) or NAVSIM's (x, y, heading): the heading is not part of a waypoint.
     if values.len() != 2 && values.len() != 3 {
-        return Err(format!("{} values (expected x, y or x, y, heading)", values.len()));
+        return Err(format!(
+            "{} values (expected x, y or x, y, heading)",
+            values.len()
+        ));
     }
     Ok((parse_number(values[0])?, parse_number(values[1])?))
 }
