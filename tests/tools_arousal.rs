@@ -31,6 +31,7 @@ fn f0_of_a_150_hz_harmonic_tone() {
             .sum::<f64>()
     });
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "tone").expect("valid audio");
+    eprintln!("F0 of the 150 Hz tone: {:.3} Hz", r.f0_hz);
     assert!((r.f0_hz - 150.0).abs() / 150.0 < 0.02, "{}", r.f0_hz);
     assert!(r.voiced_fraction > 0.95, "{}", r.voiced_fraction);
 }
@@ -43,6 +44,10 @@ fn centroid_of_a_known_spectrum() {
     });
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "spectrum").expect("valid audio");
     let expected = 2000.0 / 1.75;
+    eprintln!(
+        "centroid: {:.2} Hz vs {expected:.2} Hz",
+        r.spectral_centroid_hz
+    );
     assert!(
         (r.spectral_centroid_hz - expected).abs() / expected < 0.02,
         "{} vs {expected}",
@@ -51,6 +56,7 @@ fn centroid_of_a_known_spectrum() {
     // Off-bin frequencies too: a single 1234 Hz tone.
     let x = synth(1.0, |t| 0.3 * sine(1234.0, t));
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "tone").expect("valid audio");
+    eprintln!("centroid of a 1234 Hz tone: {:.2} Hz", r.spectral_centroid_hz);
     assert!(
         (r.spectral_centroid_hz - 1234.0).abs() / 1234.0 < 0.02,
         "{}",
@@ -69,6 +75,7 @@ fn tempo_of_a_120_bpm_click_track() {
         }
     });
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "clicks").expect("valid audio");
+    eprintln!("tempo of the 120 BPM click track: {:.2} BPM", r.tempo_bpm);
     assert!(
         (r.tempo_bpm - 120.0).abs() / 120.0 < 0.03,
         "{}",

@@ -13,16 +13,19 @@ use crate::plan::Emotion;
 
 #[derive(Debug, clap::Args)]
 pub struct AugmentArgs {
+    /// The spoken command (WAV).
     #[arg(long)]
     pub audio: PathBuf,
     /// urgent (default 1.25× tempo, +3 semitones, +4 dB) or hesitant (0.8×, −2 semitones, −5 dB).
     #[arg(long)]
     pub emotion: Emotion,
+    /// Where the variant goes (32-bit float WAV at the input's sample rate).
     #[arg(long)]
     pub out: PathBuf,
     /// Jitter the default changes by up to ±--jitter of their size, from this seed.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Relative size of the seeded jitter.
     #[arg(long, default_value_t = 0.15)]
     pub jitter: f64,
     /// Override the tempo factor (> 1 faster).

@@ -55,8 +55,13 @@ pub fn run(args: ModulateArgs) -> anyhow::Result<()> {
     })?;
     let mut rng = StdRng::seed_from_u64(args.seed);
     let noise = (!args.no_noise).then_some(&mut rng);
+    let source = if args.input == "-" {
+        "standard input"
+    } else {
+        args.input.as_str()
+    };
     let m = modulate(&input.waypoints, input.duration, args.emotion, noise)
-        .with_context(|| format!("modulating {}", args.input))?;
+        .with_context(|| format!("modulating the trajectory from {source}"))?;
     let output = TrajectoryFile {
         waypoints: m.points,
         duration: input.duration,
