@@ -56,7 +56,10 @@ fn centroid_of_a_known_spectrum() {
     // Off-bin frequencies too: a single 1234 Hz tone.
     let x = synth(1.0, |t| 0.3 * sine(1234.0, t));
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "tone").expect("valid audio");
-    eprintln!("centroid of a 1234 Hz tone: {:.2} Hz", r.spectral_centroid_hz);
+    eprintln!(
+        "centroid of a 1234 Hz tone: {:.2} Hz",
+        r.spectral_centroid_hz
+    );
     assert!(
         (r.spectral_centroid_hz - 1234.0).abs() / 1234.0 < 0.02,
         "{}",
