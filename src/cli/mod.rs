@@ -1,10 +1,15 @@
 //! The `echovla` command line: one file per subcommand.
 
+mod arousal;
 mod audio_features;
+mod augment;
 mod common;
+mod eval;
 mod generate;
 mod image_features;
 mod inspect;
+mod modulate;
+mod plot;
 
 use clap::{Parser, Subcommand};
 
@@ -21,12 +26,22 @@ pub struct Cli {
 pub enum Command {
     /// Print a checkpoint's tower dimensions, parameter counts and weight memory.
     Inspect(inspect::InspectArgs),
-    /// Generate text from a prompt (or a multimodal conversation file).
+    /// Generate text from a prompt or a multimodal conversation file.
     Generate(generate::GenerateArgs),
     /// Log-mel features (and, with --model, audio embeddings) of a WAV or raw PCM file.
     AudioFeatures(audio_features::AudioFeaturesArgs),
     /// Preprocess images / frames and run the vision encoder.
     ImageFeatures(image_features::ImageFeaturesArgs),
+    /// The paper's acoustic arousal of a spoken command, with its four features.
+    Arousal(arousal::ArousalArgs),
+    /// An urgent or hesitant variant of a spoken command (same words, new tempo, pitch and energy).
+    Augment(augment::AugmentArgs),
+    /// Emotion-conditioned speed profile on a trajectory (JSON in, JSON out).
+    Modulate(modulate::ModulateArgs),
+    /// Open-loop L2 / collision evaluation, from files or through a running server.
+    Eval(eval::EvalArgs),
+    /// Bird's-eye-view plot of predicted vs. ground-truth trajectories (speed as colour).
+    Plot(plot::PlotArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -35,5 +50,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Generate(args) => generate::run(args),
         Command::AudioFeatures(args) => audio_features::run(args),
         Command::ImageFeatures(args) => image_features::run(args),
+        Command::Arousal(args) => arousal::run(args),
+        Command::Augment(args) => augment::run(args),
+        Command::Modulate(args) => modulate::run(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Plot(args) => plot::run(args),
     }
 }
