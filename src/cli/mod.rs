@@ -1,15 +1,15 @@
 //! The `echovla` command line: one file per subcommand.
 
-mod arousal;
-mod audio_features;
-mod augment;
+pub mod arousal;
+pub mod audio_features;
+pub mod augment;
 mod common;
-mod eval;
-mod generate;
-mod image_features;
-mod inspect;
-mod modulate;
-mod plot;
+pub mod eval;
+pub mod generate;
+pub mod image_features;
+pub mod inspect;
+pub mod modulate;
+pub mod plot;
 
 use clap::{Parser, Subcommand};
 
