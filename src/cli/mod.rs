@@ -1,26 +1,23 @@
 //! The `echovla` command line: one file per subcommand.
 
+pub mod arousal;
+pub mod audio_features;
+pub mod augment;
 mod common;
-mod generate;
-mod inspect;
-mod serve;
+pub mod eval;
+pub mod generate;
+pub mod image_features;
+pub mod inspect;
+pub mod modulate;
+pub mod plot;
+pub mod serve;
 
 use clap::{Parser, Subcommand};
 
 pub use common::ModelArgs;
 
-pub mod arousal;
-pub mod augment;
-pub mod eval;
-pub mod modulate;
-pub mod plot;
-
 #[derive(Debug, Parser)]
-#[command(
-    name = "echovla",
-    version,
-    about = "Inference server for a user-aware driving VLA"
-)]
+#[command(name = "echovla", version, about = "Inference server for a user-aware driving VLA")]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -30,8 +27,12 @@ pub struct Cli {
 pub enum Command {
     /// Print a checkpoint's tower dimensions, parameter counts and weight memory.
     Inspect(inspect::InspectArgs),
-    /// Generate text from a prompt (or a multimodal conversation file).
+    /// Generate text from a prompt or a multimodal conversation file.
     Generate(generate::GenerateArgs),
+    /// Log-mel features (and, with --model, audio embeddings) of a WAV or raw PCM file.
+    AudioFeatures(audio_features::AudioFeaturesArgs),
+    /// Preprocess images / frames and run the vision encoder.
+    ImageFeatures(image_features::ImageFeaturesArgs),
     /// The paper's acoustic arousal of a spoken command, with its four features.
     Arousal(arousal::ArousalArgs),
     /// An urgent or hesitant variant of a spoken command (same words, new tempo, pitch and energy).
@@ -50,6 +51,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Inspect(args) => inspect::run(args),
         Command::Generate(args) => generate::run(args),
+        Command::AudioFeatures(args) => audio_features::run(args),
+        Command::ImageFeatures(args) => image_features::run(args),
         Command::Arousal(args) => arousal::run(args),
         Command::Augment(args) => augment::run(args),
         Command::Modulate(args) => modulate::run(args),

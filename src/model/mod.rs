@@ -1,8 +1,10 @@
 //! The thinker of Qwen2.5-Omni: one file per tower, TMRoPE, the fused forward.
 
 pub mod audio_encoder;
+pub mod audio_stream;
 pub mod kv_cache;
 pub mod rope;
 pub mod text;
 pub mod thinker;
 pub mod vision_encoder;
+pub mod vision_windows;

@@ -64,12 +64,12 @@ pub fn parse_points(text: &str) -> Result<Vec<(f64, f64)>, ListError> {
         .or_else(|| text.find('('))
         .ok_or(ListError::NoList)?;
     let rest = &text[start..];
-    let body = if rest.starts_with('[') {
+    let body = if let Some(inner) = rest.strip_prefix('[') {
         match closing(rest) {
             Some(end) => &rest[1..end],
             None => {
                 return Err(ListError::Unclosed {
-                    items: split_top(&rest[1..]).len(),
+                    items: split_top(inner).len(),
                 })
             }
         }
