@@ -245,6 +245,8 @@ components:
         constrain_cot: { type: boolean, description: Enforce the canonical chain-of-thought format. }
         min_pixels: { type: integer, minimum: 1 }
         max_pixels: { type: integer, minimum: 1 }
+        video_min_pixels: { type: integer, minimum: 1 }
+        video_max_pixels: { type: integer, minimum: 1 }
         fps: { type: number, exclusiveMinimum: 0, description: Frame rate of `frame` parts. }
         timeout_s: { type: number, exclusiveMinimum: 0, description: 'At most the server''s request timeout.' }
     PlanMultipart:

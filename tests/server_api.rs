@@ -201,3 +201,54 @@ async fn multipart_and_json_media_reach_the_engine_decoded() {
     );
     server.stop().await;
 }
+
+#[tokio::test]
+async fn camera_and_voice_on_the_tiny_model() {
+    let spec = Spec::load();
+    let server = TestServer::tiny(ServerConfig::default()).await;
+    let jpeg = jpeg_bytes(112, 84);
+    let wav = wav_bytes(1.2, 16_000);
+    let text_only = {
+        let form = Form::new().text("prompt", "go").text("options", r#"{"max_new_tokens": 3}"#);
+        let r = client().post(server.url("/v1/plan")).multipart(form).send().await.expect("POST");
+        let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
+        assert_eq!(status, 200, "{body}");
+        body["usage"]["prompt_tokens"].as_u64().unwrap_or(0)
+    };
+    let form = Form::new()
+        .part("image", Part::bytes(jpeg.clone()).file_name("cam.jpg"))
+        .part("audio", Part::bytes(wav.clone()).file_name("cmd.wav"))
+        .text("prompt", "go")
+        .text("options", r#"{"max_new_tokens": 3}"#);
+    let r = client().post(server.url("/v1/plan")).multipart(form).send().await.expect("POST");
+    let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
+    assert_eq!(status, 200, "{body}");
+    let with_media = body["usage"]["prompt_tokens"].as_u64().unwrap_or(0);
+    assert!(with_media > text_only + 10, "image and audio placeholders: {with_media} vs {text_only}");
+    assert!(body["timings"]["vision_encoder_ms"].as_f64().unwrap_or(0.0) > 0.0, "{body}");
+    assert!(body["timings"]["audio_encoder_ms"].as_f64().unwrap_or(0.0) > 0.0, "{body}");
+
+    // Frames as a video.
+    let form = Form::new()
+        .part("frame", Part::bytes(jpeg.clone()))
+        .part("frame", Part::bytes(jpeg.clone()))
+        .text("options", r#"{"max_new_tokens": 2, "fps": 2.0}"#);
+    let r = client().post(server.url("/v1/plan")).multipart(form).send().await.expect("POST");
+    let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
+    assert_eq!(status, 200, "{body}");
+
+    // The same media through the OpenAI route.
+    let chat = json!({
+        "messages": [{"role": "user", "content": [
+            {"type": "image_url", "image_url": {"url": format!("data:image/jpeg;base64,{}", B64.encode(&jpeg))}},
+            {"type": "input_audio", "input_audio": {"data": B64.encode(&wav), "format": "wav"}},
+            {"type": "text", "text": "go"}
+        ]}],
+        "max_tokens": 3
+    });
+    let r = client().post(server.url("/v1/chat/completions")).json(&chat).send().await.expect("POST");
+    let (status, body) = checked_json(&spec, "/v1/chat/completions", "post", r).await;
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(body["usage"]["prompt_tokens"].as_u64(), Some(with_media), "same prompt as /v1/plan");
+    server.stop().await;
+}

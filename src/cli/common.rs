@@ -43,13 +43,10 @@ pub fn parse_device(s: &str) -> anyhow::Result<Device> {
         "cpu" => Ok(Device::Cpu),
         cuda if cuda.starts_with("cuda") => {
             let ordinal = match cuda.strip_prefix("cuda:") {
-                Some(n) => n
-                    .parse()
-                    .with_context(|| format!("bad device ordinal in {cuda:?}"))?,
+                Some(n) => n.parse().with_context(|| format!("bad device ordinal in {cuda:?}"))?,
                 None => 0,
             };
-            Device::new_cuda(ordinal)
-                .with_context(|| format!("cannot open {cuda} (is the build's `cuda` feature on?)"))
+            Device::new_cuda(ordinal).with_context(|| format!("cannot open {cuda} (is the build's `cuda` feature on?)"))
         }
         other => anyhow::bail!("unknown device {other:?} (expected cpu or cuda[:N])"),
     }
@@ -81,11 +78,7 @@ pub struct SamplingArgs {
 impl SamplingArgs {
     pub fn params(&self) -> anyhow::Result<SamplingParams> {
         let p = SamplingParams {
-            temperature: if self.greedy {
-                0.0
-            } else {
-                self.temperature.unwrap_or(0.0)
-            },
+            temperature: if self.greedy { 0.0 } else { self.temperature.unwrap_or(0.0) },
             top_k: self.top_k,
             top_p: self.top_p,
             repetition_penalty: self.repetition_penalty,

@@ -4,8 +4,8 @@ use std::ops::ControlFlow;
 
 use super::backend::Backend;
 use super::task::{Completion, Task};
-use crate::pipeline::request::{Conversation, MediaInput, PlanRequest, RequestOptions};
-use crate::pipeline::{GenerateOutput, Pipeline, PipelineError};
+use crate::pipeline::request::{Conversation, MediaInput, PlanRequest};
+use crate::pipeline::{Pipeline, PipelineError};
 use crate::plan::PlanParser;
 use crate::prompt::conversation::{Message, Part};
 
@@ -30,24 +30,31 @@ impl Backend for PipelineBackend {
         task: &Task,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<Completion, PipelineError> {
-        let generation = match task {
+        // TODO(lead): `Task::Plan` becomes `self.pipeline.plan(req, on_text)` (driving prompt,
+        // acoustic arousal) once `Pipeline::plan` is on main; until then the request's own parts run
+        // through `Pipeline::run` and the text is parsed here.
+        let built;
+        let (conversation, options) = match task {
             Task::Chat {
                 conversation,
                 options,
-            } => run_conversation(&self.pipeline, conversation, options, on_text)?,
-            Task::Plan(req) => run_conversation(
-                &self.pipeline,
-                &plan_conversation(req),
-                &req.options,
-                on_text,
-            )?,
+            } => (conversation, options),
+            Task::Plan(req) => {
+                built = plan_conversation(req);
+                (&built, &req.options)
+            }
         };
+        let generation = self.pipeline.run(conversation, options, None, on_text)?;
         let plan = self.parser.parse(&generation.text);
         Ok(Completion { generation, plan })
     }
 }
 
-/// The user turn of a plan request: its prompt (or a default), system prompt when given.
+/// Default frame rate of `frame` parts, as Qwen2.5-Omni's video processor samples (2 fps).
+const DEFAULT_FPS: f64 = 2.0;
+
+/// A plan request as a conversation: optional system prompt, then the user turn with the camera
+/// (image or frames), the spoken command and the text, in that order.
 fn plan_conversation(req: &PlanRequest) -> Conversation {
     let mut conversation = Vec::new();
     if let Some(system) = &req.system {
@@ -56,6 +63,13 @@ fn plan_conversation(req: &PlanRequest) -> Conversation {
     let mut parts = Vec::new();
     if let Some(image) = &req.image {
         parts.push(Part::Image(MediaInput::Image(image.clone())));
+    }
+    if !req.frames.is_empty() {
+        parts.push(Part::Video(MediaInput::Video {
+            frames: req.frames.clone(),
+            fps: req.fps.unwrap_or(DEFAULT_FPS),
+            audio_track: None,
+        }));
     }
     if let Some(audio) = &req.audio {
         parts.push(Part::Audio(MediaInput::Audio(audio.clone())));
@@ -72,36 +86,5 @@ fn plan_conversation(req: &PlanRequest) -> Conversation {
     conversation
 }
 
-const DEFAULT_PLAN_PROMPT: &str =
-    "Analyse the spoken command and its tone, then plan the ego vehicle's trajectory for the next 3 seconds.";
-
-/// Text-only conversations through `generate_text`.
-// TODO(lead): becomes `pipeline.run(conversation, options, None, on_text)` (and `Task::Plan`
-// `pipeline.plan`) once the multimodal pipeline lands on main; until then media parts are refused.
-fn run_conversation(
-    pipeline: &Pipeline,
-    conversation: &Conversation,
-    options: &RequestOptions,
-    on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
-) -> Result<GenerateOutput, PipelineError> {
-    let mut messages = Vec::with_capacity(conversation.len());
-    for message in conversation {
-        let mut parts = Vec::with_capacity(message.parts.len());
-        for part in &message.parts {
-            match part {
-                Part::Text(t) => parts.push(Part::Text(t.clone())),
-                _ => {
-                    return Err(PipelineError::InvalidRequest(
-                        "this build's pipeline runs text-only conversations".into(),
-                    ))
-                }
-            }
-        }
-        messages.push(Message {
-            role: message.role.clone(),
-            parts,
-        });
-    }
-    let ids = pipeline.text_prompt_ids(&messages)?;
-    pipeline.generate_text(&ids, &options.generate, None, on_text)
-}
+const DEFAULT_PLAN_PROMPT: &str = "Analyse the spoken command and how it sounds, infer the user's emotion, \
+then plan the ego vehicle's trajectory for the next 3 seconds.";

@@ -149,15 +149,9 @@ mod tests {
             ignore_eos: false,
         };
         let mut d = Counter { vocab: 5, steps: 0 };
-        let g = generate(
-            first(5),
-            &mut d,
-            &[],
-            &stop,
-            &mut Sampler::new(SamplingParams::greedy()),
-            None,
-            |_| ControlFlow::Continue(()),
-        )
+        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |_| {
+            ControlFlow::Continue(())
+        })
         .unwrap();
         assert_eq!(g.ids, vec![0, 1, 2]);
         assert_eq!(g.finish_reason, FinishReason::Stop);
@@ -166,15 +160,9 @@ mod tests {
             ..stop
         };
         let mut d = Counter { vocab: 5, steps: 0 };
-        let g = generate(
-            first(5),
-            &mut d,
-            &[],
-            &stop,
-            &mut Sampler::new(SamplingParams::greedy()),
-            None,
-            |_| ControlFlow::Continue(()),
-        )
+        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |_| {
+            ControlFlow::Continue(())
+        })
         .unwrap();
         assert_eq!(g.ids.len(), 10);
         assert_eq!(g.finish_reason, FinishReason::Length);
@@ -190,21 +178,13 @@ mod tests {
             ignore_eos: false,
         };
         let mut d = Counter { vocab: 5, steps: 0 };
-        let g = generate(
-            first(5),
-            &mut d,
-            &[],
-            &stop,
-            &mut Sampler::new(SamplingParams::greedy()),
-            None,
-            |t| {
-                if t == 3 {
-                    ControlFlow::Break(())
-                } else {
-                    ControlFlow::Continue(())
-                }
-            },
-        )
+        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |t| {
+            if t == 3 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        })
         .unwrap();
         assert_eq!(g.ids, vec![0, 1, 2, 3]);
         assert_eq!(g.finish_reason, FinishReason::Cancelled);

@@ -60,22 +60,14 @@ impl Thinker {
     }
 
     /// Prefill: the prompt's embeddings at its positions. Returns the final hidden states `[1, L, H]`.
-    pub fn prefill(
-        &self,
-        embeds: &Tensor,
-        positions: &Positions3,
-        cache: &mut KvCache,
-    ) -> Result<Tensor> {
+    pub fn prefill(&self, embeds: &Tensor, positions: &Positions3, cache: &mut KvCache) -> Result<Tensor> {
         self.text.forward(embeds, positions, cache)
     }
 
     /// Logits (f32, `[vocab]`) of the last row of `hidden` `[1, L, H]`.
     pub fn last_logits(&self, hidden: &Tensor) -> Result<Vec<f32>> {
         let (_, l, _) = hidden.dims3()?;
-        self.text
-            .logits(&hidden.narrow(1, l - 1, 1)?)?
-            .flatten_all()?
-            .to_vec1()
+        self.text.logits(&hidden.narrow(1, l - 1, 1)?)?.flatten_all()?.to_vec1()
     }
 
     /// A decoder that continues after a prefill of the prompt.

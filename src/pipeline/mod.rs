@@ -127,17 +127,7 @@ impl Pipeline {
             self.thinker.last_logits(&hidden)?
         };
         timings.prefill_ms = ms(t);
-        self.decode(
-            prompt_ids,
-            first_logits,
-            &mut cache,
-            0,
-            opts,
-            start,
-            timings,
-            dump,
-            &mut on_text,
-        )
+        self.decode(prompt_ids, first_logits, &mut cache, 0, opts, start, timings, dump, &mut on_text)
     }
 
     /// The decode loop after a prefill, shared by every prompt kind.
@@ -154,9 +144,7 @@ impl Pipeline {
         dump: Option<&mut Dump>,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<GenerateOutput, PipelineError> {
-        opts.sampling
-            .validate()
-            .map_err(PipelineError::InvalidRequest)?;
+        opts.sampling.validate().map_err(PipelineError::InvalidRequest)?;
         let stop = StopConfig {
             max_new_tokens: opts.max_new_tokens,
             eos_token_ids: self.eos_token_ids.clone(),
@@ -207,15 +195,9 @@ impl Pipeline {
             dump.put_i64("generated_ids", &ids, &[ids.len()])?;
         }
         let n = generated.ids.len();
-        timings.ttft_ms = first_token_at
-            .map(|t| (t - start).as_secs_f64() * 1e3)
-            .unwrap_or(0.0);
+        timings.ttft_ms = first_token_at.map(|t| (t - start).as_secs_f64() * 1e3).unwrap_or(0.0);
         let decode_s = decode_start.elapsed().as_secs_f64();
-        timings.decode_tokens_per_s = if n > 1 && decode_s > 0.0 {
-            (n - 1) as f64 / decode_s
-        } else {
-            0.0
-        };
+        timings.decode_tokens_per_s = if n > 1 && decode_s > 0.0 { (n - 1) as f64 / decode_s } else { 0.0 };
         timings.total_ms = ms(start);
         Ok(GenerateOutput {
             text,
@@ -261,22 +243,17 @@ fn model_name(model: &str) -> String {
 }
 
 /// Stop ids: `generation_config.json`'s `eos_token_id`, else the thinker config's, else `<|im_end|>`.
-fn eos_ids(
-    dir: &Path,
-    cfg: &crate::config::ThinkerConfig,
-    tok: &Tokenizer,
-) -> Result<Vec<u32>, PipelineError> {
+fn eos_ids(dir: &Path, cfg: &crate::config::ThinkerConfig, tok: &Tokenizer) -> Result<Vec<u32>, PipelineError> {
     let path = dir.join("generation_config.json");
     if path.is_file() {
         let text = std::fs::read_to_string(&path).map_err(|e| PipelineError::File {
             path: path.clone(),
             message: e.to_string(),
         })?;
-        let json: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| PipelineError::File {
-                path: path.clone(),
-                message: format!("invalid JSON: {e}"),
-            })?;
+        let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| PipelineError::File {
+            path: path.clone(),
+            message: format!("invalid JSON: {e}"),
+        })?;
         if let Some(v) = json.get("eos_token_id") {
             if let Ok(ids) = serde_json::from_value::<crate::config::EosTokenIds>(v.clone()) {
                 return Ok(ids.to_vec());

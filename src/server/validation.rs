@@ -27,6 +27,8 @@ pub struct OptionsJson {
     pub constrain_cot: Option<bool>,
     pub min_pixels: Option<usize>,
     pub max_pixels: Option<usize>,
+    pub video_min_pixels: Option<usize>,
+    pub video_max_pixels: Option<usize>,
     /// Frame rate of `frame` parts (plan requests only).
     pub fps: Option<f64>,
     /// Give up after this many seconds (at most the server's limit).
@@ -58,21 +60,8 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
         seed: opts.seed.unwrap_or(0),
     };
     sampling.validate().map_err(ApiError::unprocessable)?;
-    for (name, v) in [
-        ("min_pixels", opts.min_pixels),
-        ("max_pixels", opts.max_pixels),
-    ] {
-        if v == Some(0) {
-            return Err(ApiError::unprocessable(format!("{name} must be > 0")));
-        }
-    }
-    if let (Some(lo), Some(hi)) = (opts.min_pixels, opts.max_pixels) {
-        if lo > hi {
-            return Err(ApiError::unprocessable(format!(
-                "min_pixels {lo} exceeds max_pixels {hi}"
-            )));
-        }
-    }
+    check_pixel_bounds("", opts.min_pixels, opts.max_pixels)?;
+    check_pixel_bounds("video_", opts.video_min_pixels, opts.video_max_pixels)?;
     if let Some(fps) = opts.fps {
         if !(fps.is_finite() && fps > 0.0) {
             return Err(ApiError::unprocessable(format!(
@@ -101,9 +90,28 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
             constrain_cot: opts.constrain_cot.unwrap_or(false),
             min_pixels: opts.min_pixels,
             max_pixels: opts.max_pixels,
+            video_min_pixels: opts.video_min_pixels,
+            video_max_pixels: opts.video_max_pixels,
         },
         deadline: Instant::now() + timeout,
     })
+}
+
+/// `{prefix}min_pixels` ≤ `{prefix}max_pixels`, both positive.
+fn check_pixel_bounds(prefix: &str, lo: Option<usize>, hi: Option<usize>) -> Result<(), ApiError> {
+    for (name, v) in [("min_pixels", lo), ("max_pixels", hi)] {
+        if v == Some(0) {
+            return Err(ApiError::unprocessable(format!("{prefix}{name} must be > 0")));
+        }
+    }
+    if let (Some(lo), Some(hi)) = (lo, hi) {
+        if lo > hi {
+            return Err(ApiError::unprocessable(format!(
+                "{prefix}min_pixels {lo} exceeds {prefix}max_pixels {hi}"
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// A piece of request media before checking: where it came from and its bytes.
