@@ -68,14 +68,24 @@ pub struct SamplingArgs {
     pub repetition_penalty: f32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, default_value_t = 256)]
-    pub max_new_tokens: usize,
+    /// Generated tokens at most (256 for generate, 512 for plan).
+    #[arg(long)]
+    pub max_new_tokens: Option<usize>,
     /// Run exactly --max-new-tokens steps, ignoring end-of-sequence tokens.
     #[arg(long)]
     pub ignore_eos: bool,
 }
 
 impl SamplingArgs {
+    /// Generation options, with `default_max_new_tokens` when the flag is absent.
+    pub fn options(&self, default_max_new_tokens: usize) -> anyhow::Result<crate::pipeline::GenerateOptions> {
+        Ok(crate::pipeline::GenerateOptions {
+            max_new_tokens: self.max_new_tokens.unwrap_or(default_max_new_tokens),
+            ignore_eos: self.ignore_eos,
+            sampling: self.params()?,
+        })
+    }
+
     pub fn params(&self) -> anyhow::Result<SamplingParams> {
         let p = SamplingParams {
             temperature: if self.greedy { 0.0 } else { self.temperature.unwrap_or(0.0) },
@@ -87,4 +97,28 @@ impl SamplingArgs {
         p.validate().map_err(anyhow::Error::msg)?;
         Ok(p)
     }
+}
+
+/// The model named by `--model`, or the built-in demo model (random weights) when none is given.
+pub fn load_pipeline(args: &ModelArgs) -> anyhow::Result<crate::pipeline::Pipeline> {
+    let device = args.device()?;
+    match &args.model {
+        Some(model) => Ok(crate::pipeline::Pipeline::load(model, &device, &args.load_options()?)?),
+        None => {
+            if args.lora.is_some() {
+                anyhow::bail!("--lora needs --model (the demo model has random weights)");
+            }
+            eprintln!("{}", crate::pipeline::DEMO_NOTICE);
+            Ok(crate::pipeline::Pipeline::demo(&device)?)
+        }
+    }
+}
+
+/// Reads a file for a request, naming it in the error.
+pub fn read_media(path: &std::path::Path) -> anyhow::Result<crate::pipeline::request::EncodedMedia> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(crate::pipeline::request::EncodedMedia {
+        bytes,
+        origin: path.display().to_string(),
+    })
 }

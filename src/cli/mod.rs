@@ -9,6 +9,7 @@ pub mod generate;
 pub mod image_features;
 pub mod inspect;
 pub mod modulate;
+pub mod plan;
 pub mod plot;
 
 use clap::{Parser, Subcommand};
@@ -28,6 +29,8 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Generate text from a prompt or a multimodal conversation file.
     Generate(generate::GenerateArgs),
+    /// Plan a trajectory from a camera image and a spoken command (the demo model without --model).
+    Plan(plan::PlanArgs),
     /// Log-mel features (and, with --model, audio embeddings) of a WAV or raw PCM file.
     AudioFeatures(audio_features::AudioFeaturesArgs),
     /// Preprocess images / frames and run the vision encoder.
@@ -48,6 +51,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Inspect(args) => inspect::run(args),
         Command::Generate(args) => generate::run(args),
+        Command::Plan(args) => plan::run(args),
         Command::AudioFeatures(args) => audio_features::run(args),
         Command::ImageFeatures(args) => image_features::run(args),
         Command::Arousal(args) => arousal::run(args),

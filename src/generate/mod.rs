@@ -1,5 +1,6 @@
 //! Generation: the decode loop over any [`Decoder`], sampling, stopping, streaming, usage.
 
+pub mod constraint;
 pub mod sampling;
 pub mod stream;
 

@@ -2,8 +2,10 @@
 //! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
 
 mod error;
+mod demo;
 pub mod media;
 mod multimodal;
+mod plan;
 pub mod request;
 pub mod timings;
 
@@ -15,10 +17,13 @@ use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 
 pub use error::PipelineError;
+pub use demo::{DEMO_MODEL_NAME, DEMO_NOTICE};
 pub use media::{MediaLimits, Processors};
+pub use plan::{PlanOutput, DRIVING_SYSTEM_PROMPT, DRIVING_USER_PROMPT};
 pub use timings::Timings;
 
 use crate::dump::Dump;
+use crate::generate::constraint::{canonical_cot_regex, CompiledGrammar};
 use crate::generate::stream::TextStreamer;
 use crate::generate::{self, FinishReason, Sampler, SamplingParams, StopConfig, Usage};
 use crate::model::text::Positions3;
@@ -39,6 +44,9 @@ pub struct Pipeline {
     pub limits: MediaLimits,
     pub device: Device,
     pub dtype: DType,
+    /// The coordinate frame the model writes its trajectories in.
+    pub plan_frame: crate::plan::Frame,
+    grammar: std::sync::OnceLock<Result<CompiledGrammar, String>>,
 }
 
 /// Options of one generation.
@@ -90,6 +98,8 @@ impl Pipeline {
             limits: MediaLimits::default(),
             device: device.clone(),
             dtype: ckpt.dtype,
+            plan_frame: Default::default(),
+            grammar: Default::default(),
         })
     }
 
@@ -127,43 +137,56 @@ impl Pipeline {
             self.thinker.last_logits(&hidden)?
         };
         timings.prefill_ms = ms(t);
-        self.decode(prompt_ids, first_logits, &mut cache, 0, opts, start, timings, dump, &mut on_text)
+        let prefilled = Prefilled {
+            ids: prompt_ids.to_vec(),
+            first_logits,
+            cache,
+            rope_delta: 0,
+            start,
+            timings,
+        };
+        self.decode(prefilled, opts, false, dump, &mut on_text)
     }
 
     /// The decode loop after a prefill, shared by every prompt kind.
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn decode(
         &self,
-        prompt_ids: &[u32],
-        first_logits: Vec<f32>,
-        cache: &mut crate::model::kv_cache::KvCache,
-        rope_delta: i64,
+        prefilled: Prefilled,
         opts: &GenerateOptions,
-        start: Instant,
-        mut timings: Timings,
+        constrain_cot: bool,
         dump: Option<&mut Dump>,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<GenerateOutput, PipelineError> {
         opts.sampling.validate().map_err(PipelineError::InvalidRequest)?;
+        let Prefilled {
+            ids: prompt_ids,
+            first_logits,
+            mut cache,
+            rope_delta,
+            start,
+            mut timings,
+        } = prefilled;
         let stop = StopConfig {
             max_new_tokens: opts.max_new_tokens,
             eos_token_ids: self.eos_token_ids.clone(),
             ignore_eos: opts.ignore_eos,
         };
+        let grammar = if constrain_cot { Some(self.cot_grammar()?) } else { None };
+        let mut grammar_state = grammar.map(|g| g.start());
         let mut sampler = Sampler::new(opts.sampling.clone());
         let mut streamer = TextStreamer::new();
         let mut text = String::new();
         let mut stream_error = None;
         let mut first_token_at = None;
         let decode_start = Instant::now();
-        let mut decoder = self.thinker.decoder(cache, rope_delta);
+        let mut decoder = self.thinker.decoder(&mut cache, rope_delta);
         let generated = generate::generate(
             first_logits,
             &mut decoder,
-            prompt_ids,
+            &prompt_ids,
             &stop,
             &mut sampler,
-            None,
+            grammar_state.as_mut().map(|g| g as &mut dyn generate::TokenConstraint),
             |id| {
                 first_token_at.get_or_insert_with(Instant::now);
                 if self.eos_token_ids.contains(&id) {
@@ -207,6 +230,28 @@ impl Pipeline {
             generated_ids: generated.ids,
         })
     }
+
+    /// The canonical-CoT grammar over this tokenizer, compiled on first use.
+    pub fn cot_grammar(&self) -> Result<&CompiledGrammar, PipelineError> {
+        let compiled = self.grammar.get_or_init(|| {
+            let eos = self.eos_token_ids.first().copied().unwrap_or(self.tokenizer.special.im_end);
+            CompiledGrammar::new(&canonical_cot_regex(6), &self.tokenizer, eos).map_err(|e| e.to_string())
+        });
+        compiled
+            .as_ref()
+            .map_err(|e| PipelineError::InvalidRequest(format!("constrained decoding unavailable: {e}")))
+    }
+}
+
+/// A prompt after its prefill, ready to decode.
+pub(crate) struct Prefilled {
+    pub ids: Vec<u32>,
+    pub first_logits: Vec<f32>,
+    pub cache: crate::model::kv_cache::KvCache,
+    pub rope_delta: i64,
+    /// When the request started (for time to first token).
+    pub start: Instant,
+    pub timings: Timings,
 }
 
 /// Records the prompt side of the dump contract.

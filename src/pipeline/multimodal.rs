@@ -9,7 +9,7 @@ use candle_core::{Device, Tensor};
 
 use super::media::{prepare, PreparedMedia};
 use super::request::{Conversation, RequestOptions};
-use super::{record_prompt, GenerateOutput, Pipeline, PipelineError, Timings};
+use super::{record_prompt, GenerateOutput, Pipeline, PipelineError, Prefilled, Timings};
 use crate::dump::Dump;
 use crate::model::rope::{rope_index, RopeInputs};
 use crate::prompt::placeholders::expand;
@@ -77,7 +77,15 @@ impl Pipeline {
             self.thinker.last_logits(&hidden)?
         };
         timings.prefill_ms = ms(t);
-        self.decode(&ids, first_logits, &mut cache, rope_delta, &opts.generate, start, timings, dump, &mut on_text)
+        let prefilled = Prefilled {
+            ids,
+            first_logits,
+            cache,
+            rope_delta,
+            start,
+            timings,
+        };
+        self.decode(prefilled, &opts.generate, opts.constrain_cot, dump, &mut on_text)
     }
 
     fn encode(

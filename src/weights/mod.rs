@@ -6,6 +6,7 @@ mod error;
 pub mod hf_cache;
 pub mod inspect;
 pub mod lora;
+pub mod random;
 mod shards;
 
 use std::path::{Path, PathBuf};

@@ -1,0 +1,126 @@
+//! A driving request end to end: camera image (or frames) + spoken command → the conversation with
+//! the default driving prompts (`models/prompts/`) → generation → the parsed [`Plan`], with the
+//! paper's acoustic arousal of the command alongside the model's own emotion.
+
+use std::ops::ControlFlow;
+
+use serde::Serialize;
+
+use super::media::decode_audio;
+use super::request::{AudioInput, Conversation, MediaInput, PlanRequest};
+use super::{GenerateOutput, Pipeline, PipelineError};
+use crate::audio::arousal::{acoustic_arousal, ArousalRanges};
+use crate::dump::Dump;
+use crate::plan::{Plan, PlanParser};
+use crate::prompt::conversation::{Message, Part, PartKind};
+
+/// The default system prompt of driving requests (it states the canonical output format).
+pub const DRIVING_SYSTEM_PROMPT: &str = include_str!("../../models/prompts/driving_system.txt");
+/// The default user text of driving requests.
+pub const DRIVING_USER_PROMPT: &str = include_str!("../../models/prompts/driving_user.txt");
+
+/// Waypoint spacing of the canonical format (nuScenes keyframes, 2 Hz).
+pub const WAYPOINT_SPACING_S: f64 = 0.5;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PlanOutput {
+    #[serde(flatten)]
+    pub generation: GenerateOutput,
+    pub plan: Plan,
+}
+
+impl Pipeline {
+    /// Runs a driving request; `on_text` streams the chain of thought and may cancel.
+    pub fn plan(
+        &self,
+        req: &PlanRequest,
+        on_text: impl FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<PlanOutput, PipelineError> {
+        self.plan_with_dump(req, None, on_text)
+    }
+
+    /// [`Pipeline::plan`] recording the dump contract's tensors.
+    pub fn plan_with_dump(
+        &self,
+        req: &PlanRequest,
+        dump: Option<&mut Dump>,
+        on_text: impl FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<PlanOutput, PipelineError> {
+        // Decode the command once: the arousal and the model see the same samples.
+        let audio = req
+            .audio
+            .as_ref()
+            .map(|a| decode_audio(a, &self.limits.audio).map(|clip| (a, clip)))
+            .transpose()?;
+        let conversation = self.plan_conversation(req, audio.as_ref().map(|(_, c)| c.clone()))?;
+        let generation = self.run(&conversation, &req.options, dump, on_text)?;
+        let parser = PlanParser::new(self.plan_frame, WAYPOINT_SPACING_S)
+            .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
+        let mut plan = parser.parse(&generation.text);
+        if let Some((input, clip)) = audio {
+            match acoustic_arousal(&clip.samples, clip.sample_rate_hz, &ArousalRanges::default(), &origin(input)) {
+                Ok(report) => plan.acoustic_arousal = Some(report),
+                Err(e) => plan.warnings.push(format!("acoustic arousal unavailable: {e}")),
+            }
+        }
+        Ok(PlanOutput { generation, plan })
+    }
+
+    /// The conversation of a driving request: system prompt, then the user turn's parts in the
+    /// requested order (image or video, audio, text by default).
+    fn plan_conversation(
+        &self,
+        req: &PlanRequest,
+        audio: Option<crate::audio::wav::AudioClip>,
+    ) -> Result<Conversation, PipelineError> {
+        let visual = match (&req.image, req.frames.is_empty()) {
+            (Some(_), false) => {
+                return Err(PipelineError::InvalidRequest(
+                    "give either an image or frames, not both".into(),
+                ))
+            }
+            (Some(image), true) => Some(Part::Image(MediaInput::Image(image.clone()))),
+            (None, false) => Some(Part::Video(MediaInput::Video {
+                frames: req.frames.clone(),
+                fps: req.fps.unwrap_or(crate::vision::video::DEFAULT_FPS),
+                audio_track: None,
+            })),
+            (None, true) => None,
+        };
+        let audio = audio.map(|clip| Part::Audio(MediaInput::Audio(AudioInput::Samples(clip))));
+        let text = Part::Text(req.prompt.clone().unwrap_or_else(|| DRIVING_USER_PROMPT.trim_end().to_string()));
+        let order = req
+            .order
+            .clone()
+            .unwrap_or_else(|| vec![PartKind::Image, PartKind::Audio, PartKind::Text]);
+        let mut slots = [visual, audio, Some(text)];
+        let mut parts = Vec::new();
+        for kind in order {
+            let slot = match kind {
+                PartKind::Image | PartKind::Video => 0,
+                PartKind::Audio => 1,
+                PartKind::Text => 2,
+            };
+            if let Some(part) = slots[slot].take() {
+                parts.push(part);
+            }
+        }
+        // Parts the order did not name keep their default place at the end.
+        parts.extend(slots.into_iter().flatten());
+        let system = req.system.clone().unwrap_or_else(|| DRIVING_SYSTEM_PROMPT.trim_end().to_string());
+        Ok(vec![
+            Message::text("system", system),
+            Message {
+                role: "user".into(),
+                parts,
+            },
+        ])
+    }
+}
+
+fn origin(audio: &AudioInput) -> String {
+    match audio {
+        AudioInput::Wav(m) | AudioInput::Pcm { media: m, .. } => m.origin.clone(),
+        AudioInput::Samples(_) => "audio".into(),
+    }
+}
