@@ -43,7 +43,7 @@ pub fn output_len(frames: usize) -> usize {
 
 /// Rows that conv2 (stride 2, padding 1) leaves of a chunk of `frames` frames.
 pub fn rows_after_conv(frames: usize) -> usize {
-    (frames + 1) / 2
+    frames.div_ceil(2)
 }
 
 pub struct AudioEncoder {

@@ -200,8 +200,7 @@ fn chunk_api_composes_to_the_whole() {
     assert!(rel_l2(&got, &enc.forward(&x).unwrap()).unwrap() < 1e-6);
     let err = enc
         .encode_chunk(&features(16, 9, 1))
-        .err()
-        .expect("9 > 2·n_window frames")
+        .expect_err("9 > 2·n_window frames")
         .to_string();
     assert!(err.contains("at most 8 frames"), "{err}");
 }
