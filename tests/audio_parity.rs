@@ -9,7 +9,6 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use common::{fixture, reference, rel_l2};
 use echovla::audio::mel::{FeatureExtractorConfig, Features, LogMelSpectrogram};
-use echovla::audio::resample::resample;
 use echovla::audio::wav::{read_wav_file, AudioLimits};
 use echovla::config::load_processor_sections;
 use echovla::model::audio_encoder::{output_len, AudioEncoder};
@@ -50,8 +49,7 @@ fn features_of(audio: &Audio, case: &str) -> Features {
         &AudioLimits::default(),
     )
     .unwrap();
-    let samples = resample(&clip.samples, clip.sample_rate_hz, 16_000).unwrap();
-    audio.mel.features(&samples).unwrap()
+    audio.mel.clip_features(&clip).unwrap()
 }
 
 /// Checks one case; returns (features rel L2, embeddings rel L2).

@@ -36,6 +36,8 @@ pub enum MelError {
     },
     #[error("no audio samples to extract features from")]
     Empty,
+    #[error(transparent)]
+    Resample(#[from] super::resample::ResampleError),
     #[error("building the features tensor: {0}")]
     Tensor(#[from] candle_core::Error),
 }
@@ -278,6 +280,14 @@ impl LogMelSpectrogram {
 
     pub fn config(&self) -> &FeatureExtractorConfig {
         &self.cfg
+    }
+
+    /// The whole front end for a decoded clip: resampling to `config().sampling_rate` (as
+    /// `librosa.load(path, sr=16000)`), then [`Self::features`].
+    pub fn clip_features(&self, clip: &super::wav::AudioClip) -> Result<Features, MelError> {
+        let samples =
+            super::resample::resample(&clip.samples, clip.sample_rate_hz, self.cfg.sampling_rate)?;
+        self.features(&samples)
     }
 
     /// The features of a mono clip at `config().sampling_rate`.

@@ -340,6 +340,7 @@ mod tests {
         let tone = tone_power(mid, 1000.0, 16_000);
         assert!((tone - 0.5).abs() < 1e-3, "tone power {tone}");
         let spurious_db = 10.0 * ((total - tone).max(1e-30) / tone).log10();
+        eprintln!("1 kHz at 44.1 kHz → 16 kHz: spurious energy {spurious_db:.1} dB");
         assert!(spurious_db < -60.0, "spurious energy {spurious_db:.1} dB");
         // The tone is where it should be: a 1 Hz mistuning would leave a visible residual.
         assert!(tone_power(mid, 1001.0, 16_000) < 1e-4);

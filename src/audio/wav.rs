@@ -114,12 +114,6 @@ pub enum AudioError {
     },
     #[error("{origin}: sample {index} is not a finite number")]
     NonFinite { origin: String, index: usize },
-    #[error("{origin}: {source}")]
-    Resample {
-        origin: String,
-        #[source]
-        source: super::resample::ResampleError,
-    },
 }
 
 /// Reads and decodes a WAV file.

@@ -10,7 +10,6 @@ use clap::Args;
 
 use super::common::ModelArgs;
 use crate::audio::mel::{FeatureExtractorConfig, Features, LogMelSpectrogram};
-use crate::audio::resample::resample;
 use crate::audio::wav::{decode_pcm, read_wav_file, AudioClip, AudioLimits, PcmFormat};
 use crate::config::load_processor_sections;
 use crate::dump::Dump;
@@ -102,13 +101,9 @@ pub fn run(args: AudioFeaturesArgs) -> anyhow::Result<()> {
             (out.features, Some(out.embeds))
         }
         _ => {
-            let samples = resample(
-                &clip.samples,
-                clip.sample_rate_hz,
-                mel.config().sampling_rate,
-            )
-            .with_context(|| format!("resampling {}", args.audio.display()))?;
-            let features = mel.features(&samples)?;
+            let features = mel
+                .clip_features(&clip)
+                .with_context(|| format!("features of {}", args.audio.display()))?;
             let embeds = match &encoder {
                 Some(enc) => Some(enc.forward(&features.to_tensor(enc.device())?)?),
                 None => None,
