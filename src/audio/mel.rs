@@ -9,13 +9,17 @@
 //! other frame, which holds nothing but `padding_value`, is represented by one computed padding frame.
 //! The result is identical to computing all frames.
 
+mod config;
+mod filters;
+
 use std::ops::Range;
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use realfft::{RealFftPlanner, RealToComplex};
-use serde::Deserialize;
-use serde_json::Value;
+
+pub use config::FeatureExtractorConfig;
+use filters::{hann_window, slaney_mel_filters, MelFilter};
 
 /// The log clamp of `_torch_extract_fbank_features`.
 const LOG_CLAMP: f64 = 1e-10;
@@ -40,152 +44,6 @@ pub enum MelError {
     Resample(#[from] super::resample::ResampleError),
     #[error("building the features tensor: {0}")]
     Tensor(#[from] candle_core::Error),
-}
-
-/// The feature extractor's settings (`preprocessor_config.json`). Missing fields take the defaults of
-/// transformers' `WhisperFeatureExtractor.__init__`; a missing section takes Qwen2.5-Omni's released
-/// values ([`FeatureExtractorConfig::omni`]).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-pub struct FeatureExtractorConfig {
-    #[serde(default = "defaults::feature_size")]
-    pub feature_size: usize,
-    #[serde(default = "defaults::sampling_rate")]
-    pub sampling_rate: u32,
-    #[serde(default = "defaults::hop_length")]
-    pub hop_length: usize,
-    /// Seconds every clip is padded (or truncated) to.
-    #[serde(default = "defaults::chunk_length")]
-    pub chunk_length: usize,
-    #[serde(default = "defaults::n_fft")]
-    pub n_fft: usize,
-    #[serde(default)]
-    pub padding_value: f32,
-    #[serde(default)]
-    pub dither: f64,
-}
-
-mod defaults {
-    pub fn feature_size() -> usize {
-        80
-    }
-    pub fn sampling_rate() -> u32 {
-        16_000
-    }
-    pub fn hop_length() -> usize {
-        160
-    }
-    pub fn chunk_length() -> usize {
-        30
-    }
-    pub fn n_fft() -> usize {
-        400
-    }
-}
-
-impl FeatureExtractorConfig {
-    /// Qwen2.5-Omni's released `preprocessor_config.json`.
-    pub fn omni() -> Self {
-        Self {
-            feature_size: 128,
-            sampling_rate: 16_000,
-            hop_length: 160,
-            chunk_length: 300,
-            n_fft: 400,
-            padding_value: 0.0,
-            dither: 0.0,
-        }
-    }
-
-    /// Parses the `feature_extractor` section returned by `config::load_processor_sections`;
-    /// `origin` names the model directory in errors.
-    pub fn from_section(section: &Value, origin: &str) -> Result<Self, MelError> {
-        if section.as_object().is_none_or(|o| o.is_empty()) {
-            return Ok(Self::omni());
-        }
-        if let Some(kind) = section
-            .get("feature_extractor_type")
-            .and_then(Value::as_str)
-        {
-            if kind != "WhisperFeatureExtractor" {
-                return Err(MelError::Config {
-                    origin: origin.into(),
-                    field: "feature_extractor_type",
-                    message: format!(
-                        "{kind:?} is not supported (expected WhisperFeatureExtractor)"
-                    ),
-                });
-            }
-        }
-        let cfg: Self =
-            serde_json::from_value(section.clone()).map_err(|source| MelError::Json {
-                origin: origin.into(),
-                source,
-            })?;
-        cfg.validate(origin)?;
-        Ok(cfg)
-    }
-
-    fn validate(&self, origin: &str) -> Result<(), MelError> {
-        let bad = |field, message: String| {
-            Err(MelError::Config {
-                origin: origin.into(),
-                field,
-                message,
-            })
-        };
-        if self.feature_size == 0 {
-            return bad("feature_size", "must be at least 1".into());
-        }
-        if self.n_fft < 2 {
-            return bad("n_fft", format!("{} is too small", self.n_fft));
-        }
-        if self.hop_length == 0 {
-            return bad("hop_length", "must be at least 1".into());
-        }
-        if self.sampling_rate == 0 {
-            return bad("sampling_rate", "must be positive".into());
-        }
-        if self.n_samples() <= self.n_fft / 2 || self.nb_max_frames() == 0 {
-            return bad(
-                "chunk_length",
-                format!(
-                    "{} s is shorter than one analysis window",
-                    self.chunk_length
-                ),
-            );
-        }
-        if self.dither != 0.0 {
-            return bad(
-                "dither",
-                format!(
-                    "{} is not supported (it makes features random)",
-                    self.dither
-                ),
-            );
-        }
-        if !self.padding_value.is_finite() {
-            return bad("padding_value", "must be finite".into());
-        }
-        Ok(())
-    }
-
-    /// Samples every clip is padded or truncated to.
-    pub fn n_samples(&self) -> usize {
-        self.chunk_length * self.sampling_rate as usize
-    }
-
-    /// Frames of the padded spectrogram (after the reference drops the last STFT frame).
-    pub fn nb_max_frames(&self) -> usize {
-        let pad = self.n_fft / 2;
-        (self.n_samples() + 2 * pad).saturating_sub(self.n_fft) / self.hop_length
-    }
-
-    /// Frames of a clip of `n` samples that the attention mask marks valid: `ceil(n / hop)`.
-    pub fn valid_frames(&self, n: usize) -> usize {
-        n.min(self.n_samples())
-            .div_ceil(self.hop_length)
-            .min(self.nb_max_frames())
-    }
 }
 
 /// Log-mel features of one clip: only the valid frames.
@@ -257,12 +115,6 @@ pub struct LogMelSpectrogram {
     window: Vec<f64>,
     filters: Vec<MelFilter>,
     fft: Arc<dyn RealToComplex<f64>>,
-}
-
-/// One triangular filter: its non-zero weights from FFT bin `start` on.
-struct MelFilter {
-    start: usize,
-    weights: Vec<f64>,
 }
 
 impl LogMelSpectrogram {
@@ -426,86 +278,6 @@ impl LogMelSpectrogram {
 
 pub fn max_of(values: &[f32]) -> f32 {
     values.iter().copied().fold(f32::NEG_INFINITY, f32::max)
-}
-
-/// torch's periodic `hann_window` in f32: `0.5 − 0.5·cos(n · f32(2π/N))` (ATen `hamming_window`).
-fn hann_window(n: usize) -> Vec<f64> {
-    let step = (2.0 * std::f64::consts::PI / n as f64) as f32;
-    (0..n)
-        .map(|i| {
-            let arg = i as f32 * step;
-            (0.5f32 - 0.5f32 * (arg as f64).cos() as f32) as f64
-        })
-        .collect()
-}
-
-/// `audio_utils.mel_filter_bank(num_frequency_bins, num_mel_filters, 0, 8000, sampling_rate,
-/// norm="slaney", mel_scale="slaney")` in f64, rounded to f32 as the torch path uses it.
-fn slaney_mel_filters(n_bins: usize, n_mels: usize, sampling_rate: u32) -> Vec<MelFilter> {
-    let mel_max = hertz_to_mel(8000.0);
-    // np.linspace: start + i·step, the last point set to the stop value.
-    let step = mel_max / (n_mels + 1) as f64;
-    let filter_freqs: Vec<f64> = (0..n_mels + 2)
-        .map(|i| {
-            if i == n_mels + 1 {
-                mel_max
-            } else {
-                i as f64 * step
-            }
-        })
-        .map(mel_to_hertz)
-        .collect();
-    let nyquist = (sampling_rate / 2) as f64;
-    let bin_step = nyquist / (n_bins - 1) as f64;
-    let fft_freqs: Vec<f64> = (0..n_bins)
-        .map(|i| {
-            if i == n_bins - 1 {
-                nyquist
-            } else {
-                i as f64 * bin_step
-            }
-        })
-        .collect();
-    (0..n_mels)
-        .map(|m| {
-            let (lo, centre, hi) = (filter_freqs[m], filter_freqs[m + 1], filter_freqs[m + 2]);
-            let enorm = 2.0 / (hi - lo);
-            let dense: Vec<f64> = fft_freqs
-                .iter()
-                .map(|f| {
-                    let down = -(lo - f) / (centre - lo);
-                    let up = (hi - f) / (hi - centre);
-                    (down.min(up).max(0.0) * enorm) as f32 as f64
-                })
-                .collect();
-            // An empty filter (more mel bins than the FFT resolves) keeps no weights.
-            let start = dense.iter().position(|w| *w != 0.0).unwrap_or(0);
-            let end = dense.iter().rposition(|w| *w != 0.0).map_or(0, |e| e + 1);
-            MelFilter {
-                start,
-                weights: dense[start..end.max(start)].to_vec(),
-            }
-        })
-        .collect()
-}
-
-const MIN_LOG_HERTZ: f64 = 1000.0;
-const MIN_LOG_MEL: f64 = 15.0;
-
-fn hertz_to_mel(freq: f64) -> f64 {
-    if freq >= MIN_LOG_HERTZ {
-        MIN_LOG_MEL + (freq / MIN_LOG_HERTZ).ln() * (27.0 / 6.4f64.ln())
-    } else {
-        3.0 * freq / 200.0
-    }
-}
-
-fn mel_to_hertz(mel: f64) -> f64 {
-    if mel >= MIN_LOG_MEL {
-        MIN_LOG_HERTZ * ((6.4f64.ln() / 27.0) * (mel - MIN_LOG_MEL)).exp()
-    } else {
-        200.0 * mel / 3.0
-    }
 }
 
 #[cfg(test)]

@@ -1,3 +1,4 @@
+use super::filters::{hertz_to_mel, mel_to_hertz, slaney_mel_filters};
 use super::*;
 
 /// A config with a short window so that the brute-force reference below stays cheap.
