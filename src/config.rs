@@ -76,24 +76,25 @@ impl ModelConfig {
             .and_then(Value::as_str)
             .unwrap_or_default()
             .to_string();
-        let (kind, thinker_value) = match model_type.as_str() {
-            "qwen2_5_omni" => {
-                let thinker = value.get("thinker_config").cloned().ok_or_else(|| {
-                    ConfigError::Invalid {
+        let (kind, thinker_value) =
+            match model_type.as_str() {
+                "qwen2_5_omni" => {
+                    let thinker = value.get("thinker_config").cloned().ok_or_else(|| {
+                        ConfigError::Invalid {
+                            path: origin.to_string(),
+                            message: "model_type qwen2_5_omni but no thinker_config".into(),
+                        }
+                    })?;
+                    (CheckpointKind::FullOmni, thinker)
+                }
+                "qwen2_5_omni_thinker" => (CheckpointKind::ThinkerOnly, value),
+                _ => {
+                    return Err(ConfigError::UnknownModelType {
                         path: origin.to_string(),
-                        message: "model_type qwen2_5_omni but no thinker_config".into(),
-                    }
-                })?;
-                (CheckpointKind::FullOmni, thinker)
-            }
-            "qwen2_5_omni_thinker" => (CheckpointKind::ThinkerOnly, value),
-            _ => {
-                return Err(ConfigError::UnknownModelType {
-                    path: origin.to_string(),
-                    model_type,
-                })
-            }
-        };
+                        model_type,
+                    })
+                }
+            };
         let mut thinker_value = thinker_value;
         normalise_old_vision_keys(&mut thinker_value);
         let thinker: ThinkerConfig = serde_json::from_value(thinker_value).map_err(json)?;
@@ -108,7 +109,10 @@ impl ModelConfig {
 /// Released files carry both `embed_dim` and `hidden_size` (and `in_chans` beside `in_channels`) in
 /// `vision_config`; the new names win, the old ones fill in when alone.
 fn normalise_old_vision_keys(thinker: &mut Value) {
-    let Some(vision) = thinker.get_mut("vision_config").and_then(Value::as_object_mut) else {
+    let Some(vision) = thinker
+        .get_mut("vision_config")
+        .and_then(Value::as_object_mut)
+    else {
         return;
     };
     for (old, new) in [("embed_dim", "hidden_size"), ("in_chans", "in_channels")] {
@@ -312,7 +316,9 @@ fn text_rope(raw: &RawTextConfig) -> Result<TextRope, String> {
         .and_then(Value::as_str)
     {
         if kind != "default" && kind != "mrope" {
-            return Err(format!("unsupported rope_type {kind:?} (only default mrope)"));
+            return Err(format!(
+                "unsupported rope_type {kind:?} (only default mrope)"
+            ));
         }
     }
     let mrope_section = match source.and_then(|p| p.get("mrope_section")) {
@@ -592,8 +598,10 @@ mod tests {
     #[test]
     fn v5_rope_layout() {
         let cfg = ModelConfig::from_json_str(
-            &full(r#"{"hidden_size":64,"num_attention_heads":4,
-            "rope_parameters":{"rope_type":"default","rope_theta":500.0,"mrope_section":[4,2,2]}}"#),
+            &full(
+                r#"{"hidden_size":64,"num_attention_heads":4,
+            "rope_parameters":{"rope_type":"default","rope_theta":500.0,"mrope_section":[4,2,2]}}"#,
+            ),
             "t",
         )
         .unwrap();
@@ -615,8 +623,12 @@ mod tests {
 
     #[test]
     fn unknown_model_type_names_it() {
-        let err = ModelConfig::from_json_str(r#"{"model_type":"llama"}"#, "x/config.json").unwrap_err();
+        let err =
+            ModelConfig::from_json_str(r#"{"model_type":"llama"}"#, "x/config.json").unwrap_err();
         let msg = err.to_string();
-        assert!(msg.contains("llama") && msg.contains("x/config.json"), "{msg}");
+        assert!(
+            msg.contains("llama") && msg.contains("x/config.json"),
+            "{msg}"
+        );
     }
 }

@@ -49,7 +49,12 @@ impl Dump {
     }
 
     /// Records integers (ids, positions, grids) as i64 with the given shape.
-    pub fn put_i64(&mut self, name: &str, values: &[i64], shape: &[usize]) -> Result<(), DumpError> {
+    pub fn put_i64(
+        &mut self,
+        name: &str,
+        values: &[i64],
+        shape: &[usize],
+    ) -> Result<(), DumpError> {
         let t = Tensor::from_slice(values, shape, &Device::Cpu).map_err(|source| {
             DumpError::Tensor {
                 name: name.into(),

@@ -18,7 +18,8 @@ fn copy_thinker(edit: impl FnOnce(&mut HashMap<String, Tensor>)) -> tempfile::Te
         let entry = entry.unwrap();
         std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
     }
-    let mut tensors = candle_core::safetensors::load(src.join("model.safetensors"), &Device::Cpu).unwrap();
+    let mut tensors =
+        candle_core::safetensors::load(src.join("model.safetensors"), &Device::Cpu).unwrap();
     edit(&mut tensors);
     candle_core::safetensors::save(&tensors, dir.path().join("model.safetensors")).unwrap();
     dir
@@ -85,7 +86,10 @@ fn shape_mismatch() {
         );
     });
     let msg = load_err(dir.path());
-    assert!(msg.contains("model.layers.0.self_attn.q_proj.weight") && msg.contains("shape"), "{msg}");
+    assert!(
+        msg.contains("model.layers.0.self_attn.q_proj.weight") && msg.contains("shape"),
+        "{msg}"
+    );
     assert!(msg.contains("model.safetensors"), "{msg}");
 }
 
@@ -97,7 +101,10 @@ fn dtype_mismatch() {
         t.insert("model.norm.weight".into(), ints);
     });
     let msg = load_err(dir.path());
-    assert!(msg.contains("model.norm.weight") && msg.contains("dtype"), "{msg}");
+    assert!(
+        msg.contains("model.norm.weight") && msg.contains("dtype"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -107,13 +114,20 @@ fn unknown_model_type() {
     let text = std::fs::read_to_string(&path).unwrap();
     std::fs::write(&path, text.replacen("qwen2_5_omni_thinker", "llama", 1)).unwrap();
     let msg = load_err(dir.path());
-    assert!(msg.contains("llama") && msg.contains("config.json"), "{msg}");
+    assert!(
+        msg.contains("llama") && msg.contains("config.json"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn corrupt_safetensors() {
     let dir = copy_thinker(|_| {});
-    std::fs::write(dir.path().join("model.safetensors"), b"not safetensors at all").unwrap();
+    std::fs::write(
+        dir.path().join("model.safetensors"),
+        b"not safetensors at all",
+    )
+    .unwrap();
     let msg = load_err(dir.path());
     assert!(msg.contains("model.safetensors"), "{msg}");
 }

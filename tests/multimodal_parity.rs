@@ -19,9 +19,12 @@ fn ints(t: &Tensor) -> Vec<i64> {
 }
 
 fn run_case(p: &Pipeline, case: &str) {
-    let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture(&format!("cases/{case}/case.json"))).unwrap()).unwrap();
-    let msgs = conversation_file::load(&fixture(&format!("cases/{case}/conversation.json"))).unwrap();
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture(&format!("cases/{case}/case.json"))).unwrap(),
+    )
+    .unwrap();
+    let msgs =
+        conversation_file::load(&fixture(&format!("cases/{case}/conversation.json"))).unwrap();
     let conversation = read_conversation_media(msgs).unwrap();
     let video_size = &meta["processor_overrides"]["videos_kwargs"]["size"];
     let opts = RequestOptions {
@@ -35,18 +38,31 @@ fn run_case(p: &Pipeline, case: &str) {
         ..Default::default()
     };
     let mut dump = Dump::new();
-    p.run(&conversation, &opts, Some(&mut dump), |_| ControlFlow::Continue(()))
-        .unwrap_or_else(|e| panic!("{case}: {e}"));
+    p.run(&conversation, &opts, Some(&mut dump), |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap_or_else(|e| panic!("{case}: {e}"));
     let r = reference(&format!("cases/{case}/reference.safetensors"));
-    for name in ["input_ids", "position_ids", "rope_deltas", "image_grid_thw", "video_grid_thw", "generated_ids"] {
+    for name in [
+        "input_ids",
+        "position_ids",
+        "rope_deltas",
+        "image_grid_thw",
+        "video_grid_thw",
+        "generated_ids",
+    ] {
         if let Some(want) = r.get(name) {
-            let got = dump.get(name).unwrap_or_else(|| panic!("{case}: no {name} in the dump"));
+            let got = dump
+                .get(name)
+                .unwrap_or_else(|| panic!("{case}: no {name} in the dump"));
             assert_eq!(ints(got), ints(want), "{case}: {name}");
         }
     }
     for name in ["audio_embeds", "image_embeds", "video_embeds", "logits"] {
         if let Some(want) = r.get(name) {
-            let got = dump.get(name).unwrap_or_else(|| panic!("{case}: no {name} in the dump"));
+            let got = dump
+                .get(name)
+                .unwrap_or_else(|| panic!("{case}: no {name} in the dump"));
             let err = rel_l2(got, want).unwrap();
             eprintln!("{case}: {name} rel L2 {err:.2e}");
             assert!(err < 1e-4, "{case}: {name} rel L2 {err:e}");
@@ -55,7 +71,12 @@ fn run_case(p: &Pipeline, case: &str) {
 }
 
 fn tiny_omni() -> Pipeline {
-    Pipeline::load(fixture("models/tiny-omni").to_str().unwrap(), &Device::Cpu, &LoadOptions::default()).unwrap()
+    Pipeline::load(
+        fixture("models/tiny-omni").to_str().unwrap(),
+        &Device::Cpu,
+        &LoadOptions::default(),
+    )
+    .unwrap()
 }
 
 #[test]

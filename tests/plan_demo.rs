@@ -11,7 +11,9 @@ use echovla::pipeline::request::{AudioInput, EncodedMedia, PlanRequest, RequestO
 use echovla::pipeline::{GenerateOptions, Pipeline, DEMO_MODEL_NAME};
 
 fn example(name: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/examples").join(name)
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models/examples")
+        .join(name)
 }
 
 #[test]
@@ -23,13 +25,29 @@ fn plan_cli_on_the_demo_model_prints_a_trajectory() {
         .arg(example("turn_left_speed_up.wav"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(String::from_utf8_lossy(&out.stderr).contains("RANDOM weights"));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["model"], DEMO_MODEL_NAME);
-    assert_eq!(v["plan"]["waypoints"].as_array().map(|w| w.len()), Some(6), "{v}");
+    assert_eq!(
+        v["plan"]["waypoints"].as_array().map(|w| w.len()),
+        Some(6),
+        "{v}"
+    );
     assert!(v["plan"]["acoustic_arousal"]["arousal"].is_number());
-    for key in ["preprocess_ms", "audio_encoder_ms", "vision_encoder_ms", "prefill_ms", "ttft_ms", "decode_tokens_per_s", "total_ms"] {
+    for key in [
+        "preprocess_ms",
+        "audio_encoder_ms",
+        "vision_encoder_ms",
+        "prefill_ms",
+        "ttft_ms",
+        "decode_tokens_per_s",
+        "total_ms",
+    ] {
         assert!(v["timings"][key].is_number(), "timings.{key} missing: {v}");
     }
     assert!(v["usage"]["completion_tokens"].as_u64().unwrap() > 0);
@@ -44,7 +62,10 @@ fn plan_cli_on_the_demo_model_prints_a_trajectory() {
         .unwrap();
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("Trajectory: [") && text.contains("t=3.0s"), "{text}");
+    assert!(
+        text.contains("Trajectory: [") && text.contains("t=3.0s"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -85,7 +106,12 @@ fn constrained_output_always_parses() {
             failures.push((seed, out.generation.text.clone(), out.plan.error.clone()));
         }
     }
-    assert!(failures.is_empty(), "{} of 200 did not parse, e.g. {:?}", failures.len(), failures.first());
+    assert!(
+        failures.is_empty(),
+        "{} of 200 did not parse, e.g. {:?}",
+        failures.len(),
+        failures.first()
+    );
 }
 
 #[test]

@@ -31,7 +31,9 @@ fn mel_frames(path: &std::path::Path) -> usize {
 
 #[test]
 fn multimodal_positions_match_transformers() {
-    let cfg = ModelConfig::from_file(&fixture("models/tiny-omni/config.json")).unwrap().thinker;
+    let cfg = ModelConfig::from_file(&fixture("models/tiny-omni/config.json"))
+        .unwrap()
+        .thinker;
     let tok = RopeTokens {
         image_token_id: cfg.image_token_index,
         video_token_id: cfg.video_token_index,
@@ -56,13 +58,15 @@ fn multimodal_positions_match_transformers() {
         )
         .unwrap();
         let r = reference(&format!("cases/{case}/reference.safetensors"));
-        let msgs = conversation_file::load(&fixture(&format!("cases/{case}/conversation.json"))).unwrap();
+        let msgs =
+            conversation_file::load(&fixture(&format!("cases/{case}/conversation.json"))).unwrap();
         let mut audio_frames = Vec::new();
         for part in msgs.iter().flat_map(|m| &m.parts) {
             match part {
                 Part::Audio(MediaSource::Audio(p)) => audio_frames.push(mel_frames(p)),
                 Part::Video(MediaSource::Video {
-                    audio_track: Some(p), ..
+                    audio_track: Some(p),
+                    ..
                 }) => audio_frames.push(mel_frames(p)),
                 _ => {}
             }

@@ -21,12 +21,17 @@ fn case_json(case: &str) -> serde_json::Value {
 }
 
 fn load(model: &str, opts: LoadOptions) -> Pipeline {
-    Pipeline::load(fixture(&format!("models/{model}")).to_str().unwrap(), &Device::Cpu, &opts)
-        .unwrap_or_else(|e| panic!("loading {model}: {e}"))
+    Pipeline::load(
+        fixture(&format!("models/{model}")).to_str().unwrap(),
+        &Device::Cpu,
+        &opts,
+    )
+    .unwrap_or_else(|e| panic!("loading {model}: {e}"))
 }
 
 fn text_messages(case: &str) -> Vec<Message> {
-    let msgs = conversation_file::load(&fixture(&format!("cases/{case}/conversation.json"))).unwrap();
+    let msgs =
+        conversation_file::load(&fixture(&format!("cases/{case}/conversation.json"))).unwrap();
     msgs.into_iter()
         .map(|m| Message {
             role: m.role,
@@ -90,7 +95,10 @@ fn text_omni_custom_system_prompt() {
 
 #[test]
 fn text_thinker_only_checkpoint() {
-    let model = case_json("text_thinker")["model"].as_str().unwrap().to_string();
+    let model = case_json("text_thinker")["model"]
+        .as_str()
+        .unwrap()
+        .to_string();
     check_against_reference("text_thinker", &model, LoadOptions::default());
 }
 
@@ -112,7 +120,10 @@ fn explicit_3d_positions() {
         let p = load(&model, LoadOptions::default());
         let r = reference(&format!("cases/{case}/reference.safetensors"));
         let ids: Vec<u32> = p.text_prompt_ids(&text_messages(case)).unwrap();
-        assert_eq!(ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), ids_of(&r["input_ids"]));
+        assert_eq!(
+            ids.iter().map(|&i| i as i64).collect::<Vec<_>>(),
+            ids_of(&r["input_ids"])
+        );
         let pos = ids_of(&r["position_ids"]);
         let l = ids.len();
         let positions = Positions3 {
@@ -120,7 +131,11 @@ fn explicit_3d_positions() {
             h: pos[l..2 * l].to_vec(),
             w: pos[2 * l..].to_vec(),
         };
-        assert_ne!(positions, Positions3::text(0, l), "{case}: positions are trivial");
+        assert_ne!(
+            positions,
+            Positions3::text(0, l),
+            "{case}: positions are trivial"
+        );
         let embeds = p.thinker.text.embed(&ids).unwrap();
         let mut cache = p.thinker.text.new_cache();
         let hidden = p.thinker.prefill(&embeds, &positions, &mut cache).unwrap();
@@ -133,12 +148,15 @@ fn explicit_3d_positions() {
 /// HF-style initialisation (normal std 0.02, unit norms) of tiny-omni's thinker: the conditioning of a
 /// real checkpoint, unlike the fixture's deliberately amplified weights.
 fn hf_init_thinker(dtype: DType) -> echovla::model::thinker::Thinker {
-    let cfg = echovla::config::ModelConfig::from_file(&fixture("models/tiny-omni/config.json")).unwrap();
+    let cfg =
+        echovla::config::ModelConfig::from_file(&fixture("models/tiny-omni/config.json")).unwrap();
     let shards = echovla::weights::Shards::open(&fixture("models/tiny-omni")).unwrap();
     let mut tensors = std::collections::HashMap::new();
     let mut seed = 0u64;
     for (name, info) in shards.infos() {
-        let Some(rel) = name.strip_prefix("thinker.") else { continue };
+        let Some(rel) = name.strip_prefix("thinker.") else {
+            continue;
+        };
         seed += 1;
         let t = if rel.ends_with("norm.weight") || rel.ends_with("ln_q.weight") {
             Tensor::ones(info.shape.as_slice(), DType::F32, &Device::Cpu).unwrap()
@@ -147,8 +165,14 @@ fn hf_init_thinker(dtype: DType) -> echovla::model::thinker::Thinker {
             let v: Vec<f32> = (0..n)
                 .map(|i| {
                     // deterministic pseudo-normal via Box-Muller on a hash
-                    let h = |k: u64| ((k.wrapping_mul(0x9E3779B97F4A7C15) >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
-                    let (u1, u2) = (h(seed * 1_000_003 + 2 * i as u64), h(seed * 1_000_003 + 2 * i as u64 + 1));
+                    let h = |k: u64| {
+                        ((k.wrapping_mul(0x9E3779B97F4A7C15) >> 11) as f64 + 0.5)
+                            / (1u64 << 53) as f64
+                    };
+                    let (u1, u2) = (
+                        h(seed * 1_000_003 + 2 * i as u64),
+                        h(seed * 1_000_003 + 2 * i as u64 + 1),
+                    );
                     (0.02 * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
                 })
                 .collect();
@@ -195,7 +219,14 @@ fn bf16_close_to_f32() {
     );
     assert_eq!(bf16.dtype, DType::BF16);
     let bf16_dump = run_case(&bf16, "text_omni");
-    let err = rel_l2(bf16_dump.get("logits").unwrap(), f32_dump.get("logits").unwrap()).unwrap();
+    let err = rel_l2(
+        bf16_dump.get("logits").unwrap(),
+        f32_dump.get("logits").unwrap(),
+    )
+    .unwrap();
     eprintln!("bf16 vs f32 logits on the amplified fixture: rel L2 {err:.3e}");
-    assert!(err < 2.38e-2, "bf16 logits rel L2 {err:e} worse than transformers' bf16");
+    assert!(
+        err < 2.38e-2,
+        "bf16 logits rel L2 {err:e} worse than transformers' bf16"
+    );
 }

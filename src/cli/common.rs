@@ -43,10 +43,13 @@ pub fn parse_device(s: &str) -> anyhow::Result<Device> {
         "cpu" => Ok(Device::Cpu),
         cuda if cuda.starts_with("cuda") => {
             let ordinal = match cuda.strip_prefix("cuda:") {
-                Some(n) => n.parse().with_context(|| format!("bad device ordinal in {cuda:?}"))?,
+                Some(n) => n
+                    .parse()
+                    .with_context(|| format!("bad device ordinal in {cuda:?}"))?,
                 None => 0,
             };
-            Device::new_cuda(ordinal).with_context(|| format!("cannot open {cuda} (is the build's `cuda` feature on?)"))
+            Device::new_cuda(ordinal)
+                .with_context(|| format!("cannot open {cuda} (is the build's `cuda` feature on?)"))
         }
         other => anyhow::bail!("unknown device {other:?} (expected cpu or cuda[:N])"),
     }
@@ -78,7 +81,10 @@ pub struct SamplingArgs {
 
 impl SamplingArgs {
     /// Generation options, with `default_max_new_tokens` when the flag is absent.
-    pub fn options(&self, default_max_new_tokens: usize) -> anyhow::Result<crate::pipeline::GenerateOptions> {
+    pub fn options(
+        &self,
+        default_max_new_tokens: usize,
+    ) -> anyhow::Result<crate::pipeline::GenerateOptions> {
         Ok(crate::pipeline::GenerateOptions {
             max_new_tokens: self.max_new_tokens.unwrap_or(default_max_new_tokens),
             ignore_eos: self.ignore_eos,
@@ -88,7 +94,11 @@ impl SamplingArgs {
 
     pub fn params(&self) -> anyhow::Result<SamplingParams> {
         let p = SamplingParams {
-            temperature: if self.greedy { 0.0 } else { self.temperature.unwrap_or(0.0) },
+            temperature: if self.greedy {
+                0.0
+            } else {
+                self.temperature.unwrap_or(0.0)
+            },
             top_k: self.top_k,
             top_p: self.top_p,
             repetition_penalty: self.repetition_penalty,
@@ -103,7 +113,11 @@ impl SamplingArgs {
 pub fn load_pipeline(args: &ModelArgs) -> anyhow::Result<crate::pipeline::Pipeline> {
     let device = args.device()?;
     match &args.model {
-        Some(model) => Ok(crate::pipeline::Pipeline::load(model, &device, &args.load_options()?)?),
+        Some(model) => Ok(crate::pipeline::Pipeline::load(
+            model,
+            &device,
+            &args.load_options()?,
+        )?),
         None => {
             if args.lora.is_some() {
                 anyhow::bail!("--lora needs --model (the demo model has random weights)");
@@ -115,7 +129,9 @@ pub fn load_pipeline(args: &ModelArgs) -> anyhow::Result<crate::pipeline::Pipeli
 }
 
 /// Reads a file for a request, naming it in the error.
-pub fn read_media(path: &std::path::Path) -> anyhow::Result<crate::pipeline::request::EncodedMedia> {
+pub fn read_media(
+    path: &std::path::Path,
+) -> anyhow::Result<crate::pipeline::request::EncodedMedia> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     Ok(crate::pipeline::request::EncodedMedia {
         bytes,

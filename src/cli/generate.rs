@@ -19,7 +19,11 @@ pub struct GenerateArgs {
     #[command(flatten)]
     pub model: ModelArgs,
     /// The user's message (text-only prompt).
-    #[arg(long, required_unless_present = "conversation", conflicts_with = "conversation")]
+    #[arg(
+        long,
+        required_unless_present = "conversation",
+        conflicts_with = "conversation"
+    )]
     pub prompt: Option<String>,
     /// System prompt for --prompt (the chat template's default when absent).
     #[arg(long, requires = "prompt")]

@@ -33,10 +33,13 @@ pub fn run(args: InspectArgs) -> anyhow::Result<()> {
 /// Reads the config and, when weights are present, their headers.
 pub fn inspect_dir(dir: &Path) -> anyhow::Result<Report> {
     let cfg = ModelConfig::from_file(&dir.join("config.json"))?;
-    let has_weights =
-        dir.join("model.safetensors").is_file() || dir.join("model.safetensors.index.json").is_file();
+    let has_weights = dir.join("model.safetensors").is_file()
+        || dir.join("model.safetensors.index.json").is_file();
     let shards = if has_weights {
-        Some(Shards::open(dir).with_context(|| format!("reading the weights in {}", dir.display()))?)
+        Some(
+            Shards::open(dir)
+                .with_context(|| format!("reading the weights in {}", dir.display()))?,
+        )
     } else {
         None
     };

@@ -17,7 +17,11 @@ use clap::{Parser, Subcommand};
 pub use common::ModelArgs;
 
 #[derive(Debug, Parser)]
-#[command(name = "echovla", version, about = "Inference server for a user-aware driving VLA")]
+#[command(
+    name = "echovla",
+    version,
+    about = "Inference server for a user-aware driving VLA"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

@@ -66,7 +66,9 @@ fn parse_kind(s: &str) -> Result<PartKind, String> {
         "video" | "frames" => Ok(PartKind::Video),
         "audio" => Ok(PartKind::Audio),
         "text" => Ok(PartKind::Text),
-        other => Err(format!("unknown part {other:?} (image, video, audio, text)")),
+        other => Err(format!(
+            "unknown part {other:?} (image, video, audio, text)"
+        )),
     }
 }
 
@@ -79,9 +81,18 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     };
     let req = PlanRequest {
         image: args.image.as_deref().map(read_media).transpose()?,
-        frames: args.frames.iter().map(|f| read_media(f)).collect::<anyhow::Result<_>>()?,
+        frames: args
+            .frames
+            .iter()
+            .map(|f| read_media(f))
+            .collect::<anyhow::Result<_>>()?,
         fps: args.fps,
-        audio: args.audio.as_deref().map(read_media).transpose()?.map(AudioInput::Wav),
+        audio: args
+            .audio
+            .as_deref()
+            .map(read_media)
+            .transpose()?
+            .map(AudioInput::Wav),
         prompt: args.prompt.clone(),
         system: args.system.clone(),
         order: args.order.clone(),
@@ -123,7 +134,14 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
 
 fn print_summary(out: &PlanOutput, demo: bool) {
     let plan = &out.plan;
-    println!("--- plan{}", if demo { " (demo model: random weights)" } else { "" });
+    println!(
+        "--- plan{}",
+        if demo {
+            " (demo model: random weights)"
+        } else {
+            ""
+        }
+    );
     if let Some(e) = &plan.emotion {
         print!("emotion: {e:?}");
         if let Some(a) = plan.arousal {
@@ -134,7 +152,11 @@ fn print_summary(out: &PlanOutput, demo: bool) {
     if let Some(report) = &plan.acoustic_arousal {
         println!(
             "acoustic arousal: {:.2} (rms {:.3}, f0 {:.0} Hz, tempo {:.0} BPM, centroid {:.0} Hz)",
-            report.arousal, report.rms_energy, report.f0_hz, report.tempo_bpm, report.spectral_centroid_hz
+            report.arousal,
+            report.rms_energy,
+            report.f0_hz,
+            report.tempo_bpm,
+            report.spectral_centroid_hz
         );
     }
     if let Some(m) = &plan.meta_action {

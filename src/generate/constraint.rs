@@ -43,7 +43,11 @@ pub struct CompiledGrammar {
 
 impl CompiledGrammar {
     /// Compiles `regex` over the tokenizer's byte-level vocabulary; `eos_token_id` ends the output.
-    pub fn new(regex: &str, tokenizer: &Tokenizer, eos_token_id: u32) -> Result<Self, ConstraintError> {
+    pub fn new(
+        regex: &str,
+        tokenizer: &Tokenizer,
+        eos_token_id: u32,
+    ) -> Result<Self, ConstraintError> {
         let mut vocab = Vocabulary::new(eos_token_id);
         let mut by_bytes: HashMap<Vec<u8>, Vec<u32>> = HashMap::new();
         for (token, id) in tokenizer.inner().get_vocab(false) {
@@ -60,8 +64,12 @@ impl CompiledGrammar {
                 }
             }
         }
-        let index = Index::new(regex, &vocab).map_err(|e| ConstraintError::Compile(e.to_string()))?;
-        Ok(Self { index, eos_token_id })
+        let index =
+            Index::new(regex, &vocab).map_err(|e| ConstraintError::Compile(e.to_string()))?;
+        Ok(Self {
+            index,
+            eos_token_id,
+        })
     }
 
     /// A fresh walk through the grammar for one generation.

@@ -150,9 +150,15 @@ mod tests {
             ignore_eos: false,
         };
         let mut d = Counter { vocab: 5, steps: 0 };
-        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |_| {
-            ControlFlow::Continue(())
-        })
+        let g = generate(
+            first(5),
+            &mut d,
+            &[],
+            &stop,
+            &mut Sampler::new(SamplingParams::greedy()),
+            None,
+            |_| ControlFlow::Continue(()),
+        )
         .unwrap();
         assert_eq!(g.ids, vec![0, 1, 2]);
         assert_eq!(g.finish_reason, FinishReason::Stop);
@@ -161,9 +167,15 @@ mod tests {
             ..stop
         };
         let mut d = Counter { vocab: 5, steps: 0 };
-        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |_| {
-            ControlFlow::Continue(())
-        })
+        let g = generate(
+            first(5),
+            &mut d,
+            &[],
+            &stop,
+            &mut Sampler::new(SamplingParams::greedy()),
+            None,
+            |_| ControlFlow::Continue(()),
+        )
         .unwrap();
         assert_eq!(g.ids.len(), 10);
         assert_eq!(g.finish_reason, FinishReason::Length);
@@ -179,13 +191,21 @@ mod tests {
             ignore_eos: false,
         };
         let mut d = Counter { vocab: 5, steps: 0 };
-        let g = generate(first(5), &mut d, &[], &stop, &mut Sampler::new(SamplingParams::greedy()), None, |t| {
-            if t == 3 {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
-        })
+        let g = generate(
+            first(5),
+            &mut d,
+            &[],
+            &stop,
+            &mut Sampler::new(SamplingParams::greedy()),
+            None,
+            |t| {
+                if t == 3 {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            },
+        )
         .unwrap();
         assert_eq!(g.ids, vec![0, 1, 2, 3]);
         assert_eq!(g.finish_reason, FinishReason::Cancelled);

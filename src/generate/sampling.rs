@@ -106,7 +106,10 @@ impl Sampler {
             candidates.truncate(k.max(1));
         }
         let max = candidates[0].1;
-        let mut probs: Vec<f64> = candidates.iter().map(|(_, l)| ((l - max) as f64).exp()).collect();
+        let mut probs: Vec<f64> = candidates
+            .iter()
+            .map(|(_, l)| ((l - max) as f64).exp())
+            .collect();
         let sum: f64 = probs.iter().sum();
         probs.iter_mut().for_each(|p| *p /= sum);
         if let Some(top_p) = self.params.top_p {
@@ -197,10 +200,15 @@ mod tests {
         };
         let draw = |p: &SamplingParams| {
             let mut s = Sampler::new(p.clone());
-            (0..20).map(|_| s.sample(&mut [0.1, 0.2, 0.3, 0.4], &[], None)).collect::<Vec<_>>()
+            (0..20)
+                .map(|_| s.sample(&mut [0.1, 0.2, 0.3, 0.4], &[], None))
+                .collect::<Vec<_>>()
         };
         assert_eq!(draw(&p), draw(&p));
-        assert!(draw(&p).iter().any(|&t| t != 3), "sampling never left the argmax");
+        assert!(
+            draw(&p).iter().any(|&t| t != 3),
+            "sampling never left the argmax"
+        );
     }
 
     #[test]

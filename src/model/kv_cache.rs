@@ -73,7 +73,10 @@ impl KvCache {
         let slot = &mut self.layers[layer];
         let k_all = write(&mut slot.k, k, start, capacity)?;
         let v_all = write(&mut slot.v, v, start, capacity)?;
-        Ok((k_all.narrow(SEQ_DIM, 0, start + new)?, v_all.narrow(SEQ_DIM, 0, start + new)?))
+        Ok((
+            k_all.narrow(SEQ_DIM, 0, start + new)?,
+            v_all.narrow(SEQ_DIM, 0, start + new)?,
+        ))
     }
 
     /// Advances the cached length by `new` tokens (after all layers appended them).
@@ -129,7 +132,10 @@ mod tests {
         cache.reserve(1);
         let (k, _) = cache.append(0, &t, &t)?;
         cache.commit(1);
-        assert_eq!(k.flatten_all()?.to_vec1::<f32>()?, vec![0., 0., 1., 1., 9., 9.]);
+        assert_eq!(
+            k.flatten_all()?.to_vec1::<f32>()?,
+            vec![0., 0., 1., 1., 9., 9.]
+        );
         assert_eq!(cache.seq_len(), 3);
         assert_eq!(k.dtype(), DType::F32);
         Ok(())

@@ -45,7 +45,11 @@ pub enum RopeError {
 pub use super::audio_encoder::output_len as audio_output_len;
 
 /// Positions and the decode delta (`rope_deltas`) of `ids`.
-pub fn rope_index(ids: &[u32], tok: &RopeTokens, inputs: &RopeInputs) -> Result<(Positions3, i64), RopeError> {
+pub fn rope_index(
+    ids: &[u32],
+    tok: &RopeTokens,
+    inputs: &RopeInputs,
+) -> Result<(Positions3, i64), RopeError> {
     if inputs.image_grid_thw.is_empty() && inputs.video_grid_thw.is_empty() {
         // get_rope_index's 1-D branch (text-only and audio-only prompts).
         return Ok((Positions3::text(0, ids.len()), 0));
@@ -57,19 +61,32 @@ pub fn rope_index(ids: &[u32], tok: &RopeTokens, inputs: &RopeInputs) -> Result<
         .filter(|(_, &t)| t == tok.vision_start_token_id)
         .filter_map(|(i, _)| ids.get(i + 1).copied())
         .collect();
-    let audio_nums = ids.iter().filter(|&&t| t == tok.audio_start_token_id).count();
-    let image_nums = vision_tokens.iter().filter(|&&t| t == tok.image_token_id).count();
+    let audio_nums = ids
+        .iter()
+        .filter(|&&t| t == tok.audio_start_token_id)
+        .count();
+    let image_nums = vision_tokens
+        .iter()
+        .filter(|&&t| t == tok.image_token_id)
+        .count();
     let video_nums = if inputs.use_audio_in_video {
-        vision_tokens.iter().filter(|&&t| t == tok.audio_start_token_id).count()
+        vision_tokens
+            .iter()
+            .filter(|&&t| t == tok.audio_start_token_id)
+            .count()
     } else {
-        vision_tokens.iter().filter(|&&t| t == tok.video_token_id).count()
+        vision_tokens
+            .iter()
+            .filter(|&&t| t == tok.video_token_id)
+            .count()
     };
     let multimodal_nums = if inputs.use_audio_in_video {
         image_nums + audio_nums
     } else {
         image_nums + video_nums + audio_nums
     };
-    let (mut remain_images, mut remain_videos, mut remain_audios) = (image_nums, video_nums, audio_nums);
+    let (mut remain_images, mut remain_videos, mut remain_audios) =
+        (image_nums, video_nums, audio_nums);
     let (mut image_idx, mut video_idx, mut audio_idx) = (0usize, 0usize, 0usize);
     let mut st = 0usize;
     let find = |token: u32, remain: usize, from: usize| -> usize {
@@ -92,7 +109,9 @@ pub fn rope_index(ids: &[u32], tok: &RopeTokens, inputs: &RopeInputs) -> Result<
             break;
         }
         if min_ed == ed_audio {
-            let text_len = min_ed.checked_sub(st + 1).ok_or(RopeError::Malformed("audio"))?;
+            let text_len = min_ed
+                .checked_sub(st + 1)
+                .ok_or(RopeError::Malformed("audio"))?;
             walk.text(text_len);
             walk.text(1); // bos
             let feat = *inputs
@@ -106,11 +125,18 @@ pub fn rope_index(ids: &[u32], tok: &RopeTokens, inputs: &RopeInputs) -> Result<
             audio_idx += 1;
             remain_audios -= 1;
         } else if min_ed == ed_image {
-            let text_len = min_ed.checked_sub(st + 1).ok_or(RopeError::Malformed("image"))?;
+            let text_len = min_ed
+                .checked_sub(st + 1)
+                .ok_or(RopeError::Malformed("image"))?;
             walk.text(text_len);
             walk.text(1);
-            let grid = *inputs.image_grid_thw.get(image_idx).ok_or(RopeError::MissingInput("image"))?;
-            let t_index: Vec<i64> = (0..grid[0] as i64).map(|t| t * tok.position_id_per_seconds).collect();
+            let grid = *inputs
+                .image_grid_thw
+                .get(image_idx)
+                .ok_or(RopeError::MissingInput("image"))?;
+            let t_index: Vec<i64> = (0..grid[0] as i64)
+                .map(|t| t * tok.position_id_per_seconds)
+                .collect();
             let block = vision_block(walk.next_start(), grid, &t_index, tok.spatial_merge_size);
             let image_len = block.len();
             walk.push(block);
@@ -119,11 +145,19 @@ pub fn rope_index(ids: &[u32], tok: &RopeTokens, inputs: &RopeInputs) -> Result<
             image_idx += 1;
             remain_images -= 1;
         } else if !inputs.use_audio_in_video {
-            let text_len = min_ed.checked_sub(st + 1).ok_or(RopeError::Malformed("video"))?;
+            let text_len = min_ed
+                .checked_sub(st + 1)
+                .ok_or(RopeError::Malformed("video"))?;
             walk.text(text_len);
             walk.text(1);
-            let grid = *inputs.video_grid_thw.get(video_idx).ok_or(RopeError::MissingInput("video"))?;
-            let spg = *inputs.second_per_grids.get(video_idx).ok_or(RopeError::MissingInput("video"))?;
+            let grid = *inputs
+                .video_grid_thw
+                .get(video_idx)
+                .ok_or(RopeError::MissingInput("video"))?;
+            let spg = *inputs
+                .second_per_grids
+                .get(video_idx)
+                .ok_or(RopeError::MissingInput("video"))?;
             let t_index = video_t_index(grid[0], spg, tok.position_id_per_seconds);
             let block = vision_block(walk.next_start(), grid, &t_index, tok.spatial_merge_size);
             let video_len = block.len();
@@ -134,7 +168,9 @@ pub fn rope_index(ids: &[u32], tok: &RopeTokens, inputs: &RopeInputs) -> Result<
             remain_videos -= 1;
         } else {
             // <|vision_bos|><|audio_bos|> share a position; chunks of video then audio follow.
-            let text_len = min_ed.checked_sub(st + 2).ok_or(RopeError::Malformed("video"))?;
+            let text_len = min_ed
+                .checked_sub(st + 2)
+                .ok_or(RopeError::Malformed("video"))?;
             walk.text(text_len);
             let bos = walk.next_start();
             walk.push(Positions3::text(bos, 1));
@@ -146,8 +182,14 @@ pub fn rope_index(ids: &[u32], tok: &RopeTokens, inputs: &RopeInputs) -> Result<
                 .ok_or(RopeError::MissingInput("audio track"))?;
             let audio_len = audio_output_len(feat);
             let audio = Positions3::text(start, audio_len);
-            let grid = *inputs.video_grid_thw.get(video_idx).ok_or(RopeError::MissingInput("video"))?;
-            let spg = *inputs.second_per_grids.get(video_idx).ok_or(RopeError::MissingInput("video"))?;
+            let grid = *inputs
+                .video_grid_thw
+                .get(video_idx)
+                .ok_or(RopeError::MissingInput("video"))?;
+            let spg = *inputs
+                .second_per_grids
+                .get(video_idx)
+                .ok_or(RopeError::MissingInput("video"))?;
             let t_index = video_t_index(grid[0], spg, tok.position_id_per_seconds);
             let video = vision_block(start, grid, &t_index, tok.spatial_merge_size);
             let per_chunk = tok.position_id_per_seconds * tok.seconds_per_chunk;
@@ -393,7 +435,7 @@ mod tests {
         assert_eq!(&p.t[55..57], &[52, 77]); // video chunk 1
         assert_eq!(p.t[57], 52); // audio 50
         assert_eq!(p.t[66], 61); // last audio
-        // both eos after the *last segment* (audio, max 61), not the global max 77
+                                 // both eos after the *last segment* (audio, max 61), not the global max 77
         assert_eq!(&p.t[67..69], &[62, 62]);
         assert_eq!(p.t[69], 63);
         assert_eq!(d, 78 - ids.len() as i64);

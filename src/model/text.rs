@@ -66,7 +66,11 @@ impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dtype = self.weight.dtype();
         if dtype == DType::F32 {
-            return candle_nn::ops::rms_norm(&x.to_dtype(DType::F32)?, &self.weight, self.eps as f32);
+            return candle_nn::ops::rms_norm(
+                &x.to_dtype(DType::F32)?,
+                &self.weight,
+                self.eps as f32,
+            );
         }
         let ones = Tensor::ones(self.weight.dims1()?, DType::F32, x.device())?;
         let normed = candle_nn::ops::rms_norm(&x.to_dtype(DType::F32)?, &ones, self.eps as f32)?;
@@ -104,7 +108,12 @@ impl MultimodalRotary {
     }
 
     /// cos and sin, each `[len, head_dim/2]` in `dtype` (the rotate-half halves are identical).
-    pub fn cos_sin(&self, pos: &Positions3, dtype: DType, device: &Device) -> Result<(Tensor, Tensor)> {
+    pub fn cos_sin(
+        &self,
+        pos: &Positions3,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<(Tensor, Tensor)> {
         let half = self.inv_freq.len();
         let len = pos.len();
         let mut cos = Vec::with_capacity(len * half);
@@ -232,7 +241,11 @@ impl DecoderLayer {
         Ok(Self {
             self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
             mlp: Mlp::new(cfg, vb.pp("mlp"))?,
-            input_layernorm: RmsNorm::new(cfg.hidden_size, cfg.rms_norm_eps, vb.pp("input_layernorm"))?,
+            input_layernorm: RmsNorm::new(
+                cfg.hidden_size,
+                cfg.rms_norm_eps,
+                vb.pp("input_layernorm"),
+            )?,
             post_attention_layernorm: RmsNorm::new(
                 cfg.hidden_size,
                 cfg.rms_norm_eps,
@@ -328,7 +341,12 @@ impl TextModel {
 
     /// Runs the decoder over `embeds` `[1, L, hidden]` at `positions`, appending to `cache`; returns
     /// the final-normed hidden states `[1, L, hidden]`.
-    pub fn forward(&self, embeds: &Tensor, positions: &Positions3, cache: &mut KvCache) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        embeds: &Tensor,
+        positions: &Positions3,
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
         let (_, l, _) = embeds.dims3()?;
         if positions.len() != l {
             candle_core::bail!("{} position ids for {l} tokens", positions.len())
@@ -363,11 +381,19 @@ fn causal_mask(l: usize, offset: usize, n_rep: usize, device: &Device) -> Result
     let row: Vec<Vec<f32>> = (0..l)
         .map(|i| {
             (0..total)
-                .map(|j| if j > offset + i { f32::NEG_INFINITY } else { 0.0 })
+                .map(|j| {
+                    if j > offset + i {
+                        f32::NEG_INFINITY
+                    } else {
+                        0.0
+                    }
+                })
                 .collect()
         })
         .collect();
-    let data: Vec<f32> = (0..n_rep).flat_map(|_| row.iter().flatten().copied()).collect();
+    let data: Vec<f32> = (0..n_rep)
+        .flat_map(|_| row.iter().flatten().copied())
+        .collect();
     Tensor::from_vec(data, (n_rep * l, total), device)
 }
 

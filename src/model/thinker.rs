@@ -47,7 +47,10 @@ impl Thinker {
             image_token_id: self.config.image_token_index,
             video_token_id: self.config.video_token_index,
             audio_token_id: self.config.audio_token_index,
-            vision_start_token_id: self.config.vision_start_token_id.unwrap_or(vision_start_token_id),
+            vision_start_token_id: self
+                .config
+                .vision_start_token_id
+                .unwrap_or(vision_start_token_id),
             audio_start_token_id: self.config.audio_start_token_id,
             spatial_merge_size: self.config.vision_config.spatial_merge_size,
             position_id_per_seconds: self.config.position_id_per_seconds as i64,
@@ -60,14 +63,22 @@ impl Thinker {
     }
 
     /// Prefill: the prompt's embeddings at its positions. Returns the final hidden states `[1, L, H]`.
-    pub fn prefill(&self, embeds: &Tensor, positions: &Positions3, cache: &mut KvCache) -> Result<Tensor> {
+    pub fn prefill(
+        &self,
+        embeds: &Tensor,
+        positions: &Positions3,
+        cache: &mut KvCache,
+    ) -> Result<Tensor> {
         self.text.forward(embeds, positions, cache)
     }
 
     /// Logits (f32, `[vocab]`) of the last row of `hidden` `[1, L, H]`.
     pub fn last_logits(&self, hidden: &Tensor) -> Result<Vec<f32>> {
         let (_, l, _) = hidden.dims3()?;
-        self.text.logits(&hidden.narrow(1, l - 1, 1)?)?.flatten_all()?.to_vec1()
+        self.text
+            .logits(&hidden.narrow(1, l - 1, 1)?)?
+            .flatten_all()?
+            .to_vec1()
     }
 
     /// A decoder that continues after a prefill of the prompt.

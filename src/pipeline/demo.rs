@@ -23,10 +23,28 @@ pub const DEMO_NOTICE: &str = "echovla demo model: RANDOM weights, the output is
 
 /// Omni's 22 added tokens (SPEC §3), placed after the 256 byte tokens.
 const ADDED_TOKENS: [&str; 22] = [
-    "<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|AUDIO|>", "<|audio_bos|>", "<|audio_eos|>",
-    "<|box_end|>", "<|quad_start|>", "<|quad_end|>", "<|vision_bos|>", "<|vision_eos|>", "<|vision_pad|>",
-    "<|IMAGE|>", "<|VIDEO|>", "<tool_call>", "</tool_call>", "<|fim_prefix|>", "<|fim_middle|>",
-    "<|fim_suffix|>", "<|fim_pad|>", "<|repo_name|>", "<|file_sep|>",
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|AUDIO|>",
+    "<|audio_bos|>",
+    "<|audio_eos|>",
+    "<|box_end|>",
+    "<|quad_start|>",
+    "<|quad_end|>",
+    "<|vision_bos|>",
+    "<|vision_eos|>",
+    "<|vision_pad|>",
+    "<|IMAGE|>",
+    "<|VIDEO|>",
+    "<tool_call>",
+    "</tool_call>",
+    "<|fim_prefix|>",
+    "<|fim_middle|>",
+    "<|fim_suffix|>",
+    "<|fim_pad|>",
+    "<|repo_name|>",
+    "<|file_sep|>",
 ];
 
 const SEED: u64 = 20250301;
@@ -99,17 +117,25 @@ impl Pipeline {
             path: "<built-in demo>".into(),
             message,
         };
-        let config = ModelConfig::from_json_str(&demo_config().to_string(), "<built-in demo config>")
-            .map_err(|e| invalid(e.to_string()))?;
+        let config =
+            ModelConfig::from_json_str(&demo_config().to_string(), "<built-in demo config>")
+                .map_err(|e| invalid(e.to_string()))?;
         let inner = tokenizers::Tokenizer::from_bytes(demo_tokenizer_json().to_string().as_bytes())
             .map_err(|e| invalid(format!("demo tokenizer: {e}")))?;
         let tokenizer = Tokenizer::new(inner, SpecialTokenNames::default(), Some(&config.thinker))?;
         let dtype = DType::F32;
         let vb = RandomBackend::var_builder(SEED, dtype, device);
-        let thinker = Thinker::new(&config.thinker, vb).map_err(|e| PipelineError::Weights(e.to_string()))?;
+        let thinker =
+            Thinker::new(&config.thinker, vb).map_err(|e| PipelineError::Weights(e.to_string()))?;
         // A small pixel budget keeps the random demo fast on a laptop CPU.
-        let image = ImageProcessor::from_config(&json!({"min_pixels": 3136, "max_pixels": 200704}), "demo")?;
-        let video = VideoProcessor::from_config(&json!({"min_pixels": 3136, "max_pixels": 100352}), "demo")?;
+        let image = ImageProcessor::from_config(
+            &json!({"min_pixels": 3136, "max_pixels": 200704}),
+            "demo",
+        )?;
+        let video = VideoProcessor::from_config(
+            &json!({"min_pixels": 3136, "max_pixels": 100352}),
+            "demo",
+        )?;
         Ok(Self {
             name: DEMO_MODEL_NAME.to_string(),
             dir: None,
@@ -142,12 +168,31 @@ mod tests {
     #[test]
     fn demo_builds_and_is_deterministic() {
         let a = Pipeline::demo(&Device::Cpu).unwrap();
-        let ids = a.tokenizer.encode("<|im_start|>user\nturn left<|im_end|>").unwrap();
+        let ids = a
+            .tokenizer
+            .encode("<|im_start|>user\nturn left<|im_end|>")
+            .unwrap();
         assert_eq!(ids[0], added_id("<|im_start|>"));
         assert_eq!(a.tokenizer.decode(&ids).unwrap(), "user\nturn left");
         let b = Pipeline::demo(&Device::Cpu).unwrap();
-        let la = a.thinker.text.embed(&ids).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let lb = b.thinker.text.embed(&ids).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let la = a
+            .thinker
+            .text
+            .embed(&ids)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let lb = b
+            .thinker
+            .text
+            .embed(&ids)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert_eq!(la, lb);
     }
 }

@@ -9,7 +9,10 @@ use crate::audio::wav::{decode_pcm, decode_wav_bytes, AudioClip, AudioLimits};
 use crate::model::audio_encoder::output_len;
 use crate::prompt::conversation::Part;
 use crate::prompt::placeholders::{PlaceholderCounts, VideoTokens};
-use crate::vision::{decode_image, DecodeLimits, ImageProcessor, PixelBounds, VideoInput, VideoProcessor, VisionInput};
+use crate::vision::{
+    decode_image, DecodeLimits, ImageProcessor, PixelBounds, VideoInput, VideoProcessor,
+    VisionInput,
+};
 
 use super::request::{AudioInput, Conversation, EncodedMedia, MediaInput, RequestOptions};
 use super::PipelineError;
@@ -44,8 +47,8 @@ pub struct Processors {
 impl Processors {
     /// From a checkpoint's `preprocessor_config.json` / `processor_config.json` (class defaults otherwise).
     pub fn from_model_dir(dir: &std::path::Path) -> Result<Self, PipelineError> {
-        let sections = crate::config::load_processor_sections(dir)
-            .map_err(|e| PipelineError::File {
+        let sections =
+            crate::config::load_processor_sections(dir).map_err(|e| PipelineError::File {
                 path: dir.to_path_buf(),
                 message: e.to_string(),
             })?;
@@ -103,7 +106,9 @@ pub fn prepare(
                     )));
                 }
                 let image = decode_image(&media.bytes, &media.origin, &limits.image)?;
-                let input = processors.image.preprocess(&image, image_bounds, &media.origin)?;
+                let input = processors
+                    .image
+                    .preprocess(&image, image_bounds, &media.origin)?;
                 out.counts.image_tokens.extend(input.token_counts(merge));
                 match &mut out.images {
                     Some(all) => all.append(input),
@@ -132,7 +137,9 @@ pub fn prepare(
                     .map(|f| decode_image(&f.bytes, &f.origin, &limits.image))
                     .collect::<Result<Vec<_>, _>>()?;
                 let origin = frames.first().map(|f| f.origin.as_str()).unwrap_or("video");
-                let video = processors.video.preprocess(&decoded, *fps, video_bounds, origin)?;
+                let video = processors
+                    .video
+                    .preprocess(&decoded, *fps, video_bounds, origin)?;
                 let grid = video.input.grid_thw[0];
                 let track = match audio_track {
                     Some(track) => {
@@ -198,7 +205,14 @@ pub fn decode_audio(audio: &AudioInput, limits: &AudioLimits) -> Result<AudioCli
             format,
             sample_rate_hz,
             channels,
-        } => decode_pcm(&media.bytes, *format, *sample_rate_hz, *channels, &media.origin, limits)?,
+        } => decode_pcm(
+            &media.bytes,
+            *format,
+            *sample_rate_hz,
+            *channels,
+            &media.origin,
+            limits,
+        )?,
         AudioInput::Samples(clip) => {
             if clip.samples.is_empty() {
                 return Err(PipelineError::InvalidRequest("the audio is empty".into()));

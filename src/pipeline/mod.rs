@@ -1,8 +1,8 @@
 //! One request, start to finish, on a loaded model: prompt assembly → encoders → prefill → decode
 //! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
 
-mod error;
 mod demo;
+mod error;
 pub mod media;
 mod multimodal;
 mod plan;
@@ -16,8 +16,8 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 
-pub use error::PipelineError;
 pub use demo::{DEMO_MODEL_NAME, DEMO_NOTICE};
+pub use error::PipelineError;
 pub use media::{MediaLimits, Processors};
 pub use plan::{PlanOutput, DRIVING_SYSTEM_PROMPT, DRIVING_USER_PROMPT};
 pub use timings::Timings;
@@ -157,7 +157,9 @@ impl Pipeline {
         dump: Option<&mut Dump>,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<GenerateOutput, PipelineError> {
-        opts.sampling.validate().map_err(PipelineError::InvalidRequest)?;
+        opts.sampling
+            .validate()
+            .map_err(PipelineError::InvalidRequest)?;
         let Prefilled {
             ids: prompt_ids,
             first_logits,
@@ -171,7 +173,11 @@ impl Pipeline {
             eos_token_ids: self.eos_token_ids.clone(),
             ignore_eos: opts.ignore_eos,
         };
-        let grammar = if constrain_cot { Some(self.cot_grammar()?) } else { None };
+        let grammar = if constrain_cot {
+            Some(self.cot_grammar()?)
+        } else {
+            None
+        };
         let mut grammar_state = grammar.map(|g| g.start());
         let mut sampler = Sampler::new(opts.sampling.clone());
         let mut streamer = TextStreamer::new();
@@ -186,7 +192,9 @@ impl Pipeline {
             &prompt_ids,
             &stop,
             &mut sampler,
-            grammar_state.as_mut().map(|g| g as &mut dyn generate::TokenConstraint),
+            grammar_state
+                .as_mut()
+                .map(|g| g as &mut dyn generate::TokenConstraint),
             |id| {
                 first_token_at.get_or_insert_with(Instant::now);
                 if self.eos_token_ids.contains(&id) {
@@ -218,9 +226,15 @@ impl Pipeline {
             dump.put_i64("generated_ids", &ids, &[ids.len()])?;
         }
         let n = generated.ids.len();
-        timings.ttft_ms = first_token_at.map(|t| (t - start).as_secs_f64() * 1e3).unwrap_or(0.0);
+        timings.ttft_ms = first_token_at
+            .map(|t| (t - start).as_secs_f64() * 1e3)
+            .unwrap_or(0.0);
         let decode_s = decode_start.elapsed().as_secs_f64();
-        timings.decode_tokens_per_s = if n > 1 && decode_s > 0.0 { (n - 1) as f64 / decode_s } else { 0.0 };
+        timings.decode_tokens_per_s = if n > 1 && decode_s > 0.0 {
+            (n - 1) as f64 / decode_s
+        } else {
+            0.0
+        };
         timings.total_ms = ms(start);
         Ok(GenerateOutput {
             text,
@@ -234,12 +248,17 @@ impl Pipeline {
     /// The canonical-CoT grammar over this tokenizer, compiled on first use.
     pub fn cot_grammar(&self) -> Result<&CompiledGrammar, PipelineError> {
         let compiled = self.grammar.get_or_init(|| {
-            let eos = self.eos_token_ids.first().copied().unwrap_or(self.tokenizer.special.im_end);
-            CompiledGrammar::new(&canonical_cot_regex(6), &self.tokenizer, eos).map_err(|e| e.to_string())
+            let eos = self
+                .eos_token_ids
+                .first()
+                .copied()
+                .unwrap_or(self.tokenizer.special.im_end);
+            CompiledGrammar::new(&canonical_cot_regex(6), &self.tokenizer, eos)
+                .map_err(|e| e.to_string())
         });
-        compiled
-            .as_ref()
-            .map_err(|e| PipelineError::InvalidRequest(format!("constrained decoding unavailable: {e}")))
+        compiled.as_ref().map_err(|e| {
+            PipelineError::InvalidRequest(format!("constrained decoding unavailable: {e}"))
+        })
     }
 }
 
@@ -288,17 +307,22 @@ fn model_name(model: &str) -> String {
 }
 
 /// Stop ids: `generation_config.json`'s `eos_token_id`, else the thinker config's, else `<|im_end|>`.
-fn eos_ids(dir: &Path, cfg: &crate::config::ThinkerConfig, tok: &Tokenizer) -> Result<Vec<u32>, PipelineError> {
+fn eos_ids(
+    dir: &Path,
+    cfg: &crate::config::ThinkerConfig,
+    tok: &Tokenizer,
+) -> Result<Vec<u32>, PipelineError> {
     let path = dir.join("generation_config.json");
     if path.is_file() {
         let text = std::fs::read_to_string(&path).map_err(|e| PipelineError::File {
             path: path.clone(),
             message: e.to_string(),
         })?;
-        let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| PipelineError::File {
-            path: path.clone(),
-            message: format!("invalid JSON: {e}"),
-        })?;
+        let json: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| PipelineError::File {
+                path: path.clone(),
+                message: format!("invalid JSON: {e}"),
+            })?;
         if let Some(v) = json.get("eos_token_id") {
             if let Ok(ids) = serde_json::from_value::<crate::config::EosTokenIds>(v.clone()) {
                 return Ok(ids.to_vec());

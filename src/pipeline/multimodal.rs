@@ -50,10 +50,15 @@ impl Pipeline {
         }
         let embeddings = self.encode(&media, &mut timings, dump.as_deref_mut())?;
         let embeds = self.fuse(&ids, &embeddings)?;
-        let video_grids: Vec<[usize; 3]> = media.videos.iter().map(|v| v.input.grid_thw[0]).collect();
+        let video_grids: Vec<[usize; 3]> =
+            media.videos.iter().map(|v| v.input.grid_thw[0]).collect();
         let spg: Vec<f64> = media.videos.iter().map(|v| v.second_per_grid).collect();
         let audio_frames: Vec<usize> = media.audios.iter().map(|a| a.n_frames).collect();
-        let image_grids = media.images.as_ref().map(|i| i.grid_thw.clone()).unwrap_or_default();
+        let image_grids = media
+            .images
+            .as_ref()
+            .map(|i| i.grid_thw.clone())
+            .unwrap_or_default();
         let (positions, rope_delta) = rope_index(
             &ids,
             &self.thinker.rope_tokens(self.tokenizer.special.vision_bos),
@@ -67,7 +72,9 @@ impl Pipeline {
         )?;
         let mut cache = self.thinker.text.new_cache();
         let t = Instant::now();
-        let hidden = self.thinker.prefill(&embeds.unsqueeze(0)?, &positions, &mut cache)?;
+        let hidden = self
+            .thinker
+            .prefill(&embeds.unsqueeze(0)?, &positions, &mut cache)?;
         let first_logits = if let Some(dump) = dump.as_deref_mut() {
             let logits = self.thinker.text.logits(&hidden)?.squeeze(0)?;
             record_prompt(dump, &ids, &positions, rope_delta, &logits)?;
@@ -85,14 +92,20 @@ impl Pipeline {
             start,
             timings,
         };
-        self.decode(prefilled, &opts.generate, opts.constrain_cot, dump, &mut on_text)
+        self.decode(
+            prefilled,
+            &opts.generate,
+            opts.constrain_cot,
+            dump,
+            &mut on_text,
+        )
     }
 
     fn encode(
         &self,
         media: &PreparedMedia,
         timings: &mut Timings,
-        mut dump: Option<&mut Dump>,
+        dump: Option<&mut Dump>,
     ) -> Result<Embeddings, PipelineError> {
         let device = &self.device;
         let t = Instant::now();
@@ -110,7 +123,10 @@ impl Pipeline {
         timings.audio_encoder_ms = ms(t);
         let t = Instant::now();
         let image = match &media.images {
-            Some(images) => Some(self.thinker.vision.forward(&images.to_tensor(device)?.to_dtype(self.dtype)?, &images.grid_thw)?),
+            Some(images) => Some(self.thinker.vision.forward(
+                &images.to_tensor(device)?.to_dtype(self.dtype)?,
+                &images.grid_thw,
+            )?),
             None => None,
         };
         let video = if media.videos.is_empty() {
@@ -127,14 +143,22 @@ impl Pipeline {
             Some(Tensor::cat(&outs, 0)?)
         };
         timings.vision_encoder_ms = ms(t);
-        if let Some(dump) = dump.as_deref_mut() {
-            for (name, t) in [("audio_embeds", &audio), ("image_embeds", &image), ("video_embeds", &video)] {
+        if let Some(dump) = dump {
+            for (name, t) in [
+                ("audio_embeds", &audio),
+                ("image_embeds", &image),
+                ("video_embeds", &video),
+            ] {
                 if let Some(t) = t {
                     dump.put_f32(name, t)?;
                 }
             }
         }
-        Ok(Embeddings { audio, image, video })
+        Ok(Embeddings {
+            audio,
+            image,
+            video,
+        })
     }
 
     /// Token embeddings with the placeholder rows replaced, in order, by the encoders' rows.
@@ -166,7 +190,9 @@ impl Pipeline {
                 None => pieces.push(text.narrow(0, i, j - i)?),
                 Some((k, name)) => {
                     let table = tables[k].as_ref().ok_or_else(|| {
-                        PipelineError::InvalidRequest(format!("{name} placeholder tokens without {name} input"))
+                        PipelineError::InvalidRequest(format!(
+                            "{name} placeholder tokens without {name} input"
+                        ))
                     })?;
                     let rows = table.dim(0)?;
                     if offsets[k] + (j - i) > rows {
@@ -208,7 +234,11 @@ fn record_media(dump: &mut Dump, media: &PreparedMedia) -> Result<(), PipelineEr
     }
     if let Some(images) = &media.images {
         dump.put_f32("pixel_values", &images.to_tensor(&cpu)?)?;
-        dump.put_i64("image_grid_thw", &images.grid_thw_i64(), &[images.grid_thw.len(), 3])?;
+        dump.put_i64(
+            "image_grid_thw",
+            &images.grid_thw_i64(),
+            &[images.grid_thw.len(), 3],
+        )?;
     }
     if !media.videos.is_empty() {
         let pixels = media
@@ -217,7 +247,11 @@ fn record_media(dump: &mut Dump, media: &PreparedMedia) -> Result<(), PipelineEr
             .map(|v| v.input.to_tensor(&cpu))
             .collect::<Result<Vec<_>, _>>()?;
         dump.put_f32("pixel_values_videos", &Tensor::cat(&pixels, 0)?)?;
-        let grids: Vec<i64> = media.videos.iter().flat_map(|v| v.input.grid_thw_i64()).collect();
+        let grids: Vec<i64> = media
+            .videos
+            .iter()
+            .flat_map(|v| v.input.grid_thw_i64())
+            .collect();
         dump.put_i64("video_grid_thw", &grids, &[media.videos.len(), 3])?;
     }
     Ok(())

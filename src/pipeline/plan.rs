@@ -58,9 +58,16 @@ impl Pipeline {
             .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
         let mut plan = parser.parse(&generation.text);
         if let Some((input, clip)) = audio {
-            match acoustic_arousal(&clip.samples, clip.sample_rate_hz, &ArousalRanges::default(), &origin(input)) {
+            match acoustic_arousal(
+                &clip.samples,
+                clip.sample_rate_hz,
+                &ArousalRanges::default(),
+                &origin(input),
+            ) {
                 Ok(report) => plan.acoustic_arousal = Some(report),
-                Err(e) => plan.warnings.push(format!("acoustic arousal unavailable: {e}")),
+                Err(e) => plan
+                    .warnings
+                    .push(format!("acoustic arousal unavailable: {e}")),
             }
         }
         Ok(PlanOutput { generation, plan })
@@ -88,7 +95,11 @@ impl Pipeline {
             (None, true) => None,
         };
         let audio = audio.map(|clip| Part::Audio(MediaInput::Audio(AudioInput::Samples(clip))));
-        let text = Part::Text(req.prompt.clone().unwrap_or_else(|| DRIVING_USER_PROMPT.trim_end().to_string()));
+        let text = Part::Text(
+            req.prompt
+                .clone()
+                .unwrap_or_else(|| DRIVING_USER_PROMPT.trim_end().to_string()),
+        );
         let order = req
             .order
             .clone()
@@ -107,7 +118,10 @@ impl Pipeline {
         }
         // Parts the order did not name keep their default place at the end.
         parts.extend(slots.into_iter().flatten());
-        let system = req.system.clone().unwrap_or_else(|| DRIVING_SYSTEM_PROMPT.trim_end().to_string());
+        let system = req
+            .system
+            .clone()
+            .unwrap_or_else(|| DRIVING_SYSTEM_PROMPT.trim_end().to_string());
         Ok(vec![
             Message::text("system", system),
             Message {

@@ -102,7 +102,9 @@ pub fn read_conversation_media(
                 .map(|p| {
                     Ok(match p {
                         Part::Text(t) => Part::Text(t),
-                        Part::Image(MediaSource::Image(path)) => Part::Image(MediaInput::Image(read(&path)?)),
+                        Part::Image(MediaSource::Image(path)) => {
+                            Part::Image(MediaInput::Image(read(&path)?))
+                        }
                         Part::Audio(MediaSource::Audio(path)) => {
                             Part::Audio(MediaInput::Audio(AudioInput::Wav(read(&path)?)))
                         }
@@ -126,7 +128,10 @@ pub fn read_conversation_media(
                     })
                 })
                 .collect::<Result<Vec<_>, _>>()?;
-            Ok(Message { role: m.role, parts })
+            Ok(Message {
+                role: m.role,
+                parts,
+            })
         })
         .collect()
 }

@@ -7,7 +7,9 @@ use std::sync::OnceLock;
 fn tables() -> &'static ([char; 256], std::collections::HashMap<char, u8>) {
     static TABLES: OnceLock<([char; 256], std::collections::HashMap<char, u8>)> = OnceLock::new();
     TABLES.get_or_init(|| {
-        let printable = |b: u32| (33..=126).contains(&b) || (161..=172).contains(&b) || (174..=255).contains(&b);
+        let printable = |b: u32| {
+            (33..=126).contains(&b) || (161..=172).contains(&b) || (174..=255).contains(&b)
+        };
         let mut to_char = ['\0'; 256];
         let mut next = 256u32;
         for b in 0..256u32 {
@@ -19,7 +21,11 @@ fn tables() -> &'static ([char; 256], std::collections::HashMap<char, u8>) {
                 c
             };
         }
-        let to_byte = to_char.iter().enumerate().map(|(b, &c)| (c, b as u8)).collect();
+        let to_byte = to_char
+            .iter()
+            .enumerate()
+            .map(|(b, &c)| (c, b as u8))
+            .collect();
         (to_char, to_byte)
     })
 }

@@ -72,10 +72,15 @@ pub fn parse(text: &str, base: &Path) -> Result<Vec<Message<MediaSource>>, Strin
                 RawContent::Parts(parts) => parts
                     .iter()
                     .enumerate()
-                    .map(|(j, p)| parse_part(p, base).map_err(|e| format!("message {i} part {j}: {e}")))
+                    .map(|(j, p)| {
+                        parse_part(p, base).map_err(|e| format!("message {i} part {j}: {e}"))
+                    })
                     .collect::<Result<_, _>>()?,
             };
-            Ok(Message { role: m.role, parts })
+            Ok(Message {
+                role: m.role,
+                parts,
+            })
         })
         .collect()
 }
@@ -107,7 +112,11 @@ fn parse_part(p: &serde_json::Value, base: &Path) -> Result<Part<MediaSource>, S
                 .and_then(|v| v.as_array())
                 .ok_or("video part needs \"video\": a list of frame paths")?
                 .iter()
-                .map(|f| f.as_str().map(|s| resolve(base, s)).ok_or("frame paths must be strings"))
+                .map(|f| {
+                    f.as_str()
+                        .map(|s| resolve(base, s))
+                        .ok_or("frame paths must be strings")
+                })
                 .collect::<Result<Vec<_>, _>>()?;
             if frames.is_empty() {
                 return Err("video part has no frames".into());
@@ -117,7 +126,11 @@ fn parse_part(p: &serde_json::Value, base: &Path) -> Result<Part<MediaSource>, S
             }
             let fps = match p.get("fps") {
                 None => None,
-                Some(v) => Some(v.as_f64().filter(|f| *f > 0.0).ok_or("fps must be a positive number")?),
+                Some(v) => Some(
+                    v.as_f64()
+                        .filter(|f| *f > 0.0)
+                        .ok_or("fps must be a positive number")?,
+                ),
             };
             let audio_track = match p.get("audio_track") {
                 None => None,
@@ -153,8 +166,14 @@ mod tests {
             {"type":"video","video":["f0.png","f1.png"],"fps":2,"audio_track":"t.wav"},{"type":"text","text":"go"}]}]"#;
         let msgs = parse(json, Path::new("/base")).unwrap();
         assert_eq!(msgs[0].parts, vec![Part::Text("S".into())]);
-        assert_eq!(msgs[1].parts[0], Part::Image(MediaSource::Image("/base/a.png".into())));
-        assert_eq!(msgs[1].parts[1], Part::Audio(MediaSource::Audio("/abs/b.wav".into())));
+        assert_eq!(
+            msgs[1].parts[0],
+            Part::Image(MediaSource::Image("/base/a.png".into()))
+        );
+        assert_eq!(
+            msgs[1].parts[1],
+            Part::Audio(MediaSource::Audio("/abs/b.wav".into()))
+        );
         assert_eq!(
             msgs[1].parts[2],
             Part::Video(MediaSource::Video {
@@ -167,9 +186,20 @@ mod tests {
 
     #[test]
     fn rejects_bad_parts_with_location() {
-        let err = parse(r#"[{"role":"user","content":[{"type":"text","text":"a"},{"type":"gif"}]}]"#, Path::new(".")).unwrap_err();
-        assert!(err.contains("message 0 part 1") && err.contains("gif"), "{err}");
-        let err = parse(r#"[{"role":"user","content":[{"type":"video","video":["a"],"audio":"x"}]}]"#, Path::new(".")).unwrap_err();
+        let err = parse(
+            r#"[{"role":"user","content":[{"type":"text","text":"a"},{"type":"gif"}]}]"#,
+            Path::new("."),
+        )
+        .unwrap_err();
+        assert!(
+            err.contains("message 0 part 1") && err.contains("gif"),
+            "{err}"
+        );
+        let err = parse(
+            r#"[{"role":"user","content":[{"type":"video","video":["a"],"audio":"x"}]}]"#,
+            Path::new("."),
+        )
+        .unwrap_err();
         assert!(err.contains("audio_track"), "{err}");
     }
 }

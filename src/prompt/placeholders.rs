@@ -70,7 +70,14 @@ pub fn expand(
                 Some(audio_len) => {
                     let per_chunk = (position_id_per_seconds * seconds_per_chunk) as f64;
                     out.push(special.audio_bos);
-                    interleave(video, audio_len, position_id_per_seconds as f64, per_chunk, special, &mut out);
+                    interleave(
+                        video,
+                        audio_len,
+                        position_id_per_seconds as f64,
+                        per_chunk,
+                        special,
+                        &mut out,
+                    );
                     out.push(special.audio_eos);
                 }
             }
@@ -81,7 +88,12 @@ pub fn expand(
     Ok(out)
 }
 
-fn check_count(ids: &[u32], token: u32, kind: &'static str, given: usize) -> Result<(), PlaceholderError> {
+fn check_count(
+    ids: &[u32],
+    token: u32,
+    kind: &'static str,
+    given: usize,
+) -> Result<(), PlaceholderError> {
     let found = ids.iter().filter(|&&t| t == token).count();
     if found == given {
         Ok(())
@@ -100,7 +112,12 @@ fn interleave(
     out: &mut Vec<u32>,
 ) {
     let video_times: Vec<f64> = (0..video.steps)
-        .flat_map(|k| std::iter::repeat_n(k as f64 * video.second_per_grid * per_second, video.tokens_per_step))
+        .flat_map(|k| {
+            std::iter::repeat_n(
+                k as f64 * video.second_per_grid * per_second,
+                video.tokens_per_step,
+            )
+        })
         .collect();
     let audio_times: Vec<f64> = (0..audio_len).map(|i| i as f64).collect();
     let video_chunks = chunk_lengths(&video_times, per_chunk);

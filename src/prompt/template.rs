@@ -31,9 +31,15 @@ pub fn render<M>(
         for part in &message.parts {
             match part {
                 Part::Text(text) => out.push_str(text),
-                Part::Image(_) => push_block(&mut out, &names.vision_bos, &names.image, &names.vision_eos),
-                Part::Audio(_) => push_block(&mut out, &names.audio_bos, &names.audio, &names.audio_eos),
-                Part::Video(_) => push_block(&mut out, &names.vision_bos, &names.video, &names.vision_eos),
+                Part::Image(_) => {
+                    push_block(&mut out, &names.vision_bos, &names.image, &names.vision_eos)
+                }
+                Part::Audio(_) => {
+                    push_block(&mut out, &names.audio_bos, &names.audio, &names.audio_eos)
+                }
+                Part::Video(_) => {
+                    push_block(&mut out, &names.vision_bos, &names.video, &names.vision_eos)
+                }
             }
         }
         push_turn_end(&mut out, names);
@@ -83,7 +89,12 @@ mod tests {
             Message::<()>::text("system", "S"),
             Message {
                 role: "user".into(),
-                parts: vec![Part::Audio(()), Part::Text("a".into()), Part::Image(()), Part::Video(())],
+                parts: vec![
+                    Part::Audio(()),
+                    Part::Text("a".into()),
+                    Part::Image(()),
+                    Part::Video(()),
+                ],
             },
         ];
         assert_eq!(

@@ -19,7 +19,9 @@ pub enum TokenizerError {
     Config { path: PathBuf, message: String },
     #[error("the tokenizer has no special token {name:?} ({role})")]
     MissingSpecial { name: String, role: &'static str },
-    #[error("config.json says {field} = {config_id} but the tokenizer has {name:?} = {tokenizer_id}")]
+    #[error(
+        "config.json says {field} = {config_id} but the tokenizer has {name:?} = {tokenizer_id}"
+    )]
     Inconsistent {
         field: &'static str,
         config_id: u32,
@@ -92,7 +94,10 @@ impl std::fmt::Debug for Tokenizer {
 impl Tokenizer {
     /// Loads `tokenizer.json` (+ `tokenizer_config.json`) from a model directory and checks the special
     /// ids against `config.json`'s.
-    pub fn from_model_dir(dir: &Path, config: Option<&ThinkerConfig>) -> Result<Self, TokenizerError> {
+    pub fn from_model_dir(
+        dir: &Path,
+        config: Option<&ThinkerConfig>,
+    ) -> Result<Self, TokenizerError> {
         let path = dir.join("tokenizer.json");
         if !path.is_file() {
             return Err(TokenizerError::Missing(path));
@@ -133,11 +138,36 @@ impl Tokenizer {
         };
         if let Some(cfg) = config {
             let checks: [(&'static str, u32, &str, u32); 6] = [
-                ("audio_token_index", cfg.audio_token_index, &names.audio, special.audio_pad),
-                ("image_token_index", cfg.image_token_index, &names.image, special.image_pad),
-                ("video_token_index", cfg.video_token_index, &names.video, special.video_pad),
-                ("audio_start_token_id", cfg.audio_start_token_id, &names.audio_bos, special.audio_bos),
-                ("audio_end_token_id", cfg.audio_end_token_id, &names.audio_eos, special.audio_eos),
+                (
+                    "audio_token_index",
+                    cfg.audio_token_index,
+                    &names.audio,
+                    special.audio_pad,
+                ),
+                (
+                    "image_token_index",
+                    cfg.image_token_index,
+                    &names.image,
+                    special.image_pad,
+                ),
+                (
+                    "video_token_index",
+                    cfg.video_token_index,
+                    &names.video,
+                    special.video_pad,
+                ),
+                (
+                    "audio_start_token_id",
+                    cfg.audio_start_token_id,
+                    &names.audio_bos,
+                    special.audio_bos,
+                ),
+                (
+                    "audio_end_token_id",
+                    cfg.audio_end_token_id,
+                    &names.audio_eos,
+                    special.audio_eos,
+                ),
                 (
                     "vision_start_token_id",
                     cfg.vision_start_token_id.unwrap_or(special.vision_bos),
@@ -207,10 +237,11 @@ fn read_token_names(path: &Path) -> Result<SpecialTokenNames, TokenizerError> {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
-    let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| TokenizerError::Config {
-        path: path.to_path_buf(),
-        message: format!("invalid JSON: {e}"),
-    })?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| TokenizerError::Config {
+            path: path.to_path_buf(),
+            message: format!("invalid JSON: {e}"),
+        })?;
     let lookup = |key: &str| -> Option<String> {
         let from = |v: &serde_json::Value| -> Option<String> {
             match v.get(key)? {

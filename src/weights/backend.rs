@@ -27,12 +27,16 @@ impl CheckpointBackend {
                 .infos()
                 .iter()
                 .filter(|(name, _)| name.starts_with(&prefix))
-                .map(|(_, info)| info.shape.iter().product::<usize>() as u64 * info.dtype.bitsize() as u64 / 8)
+                .map(|(_, info)| {
+                    info.shape.iter().product::<usize>() as u64 * info.dtype.bitsize() as u64 / 8
+                })
                 .sum();
             let bar = ProgressBar::new(total);
             bar.set_style(
-                ProgressStyle::with_template("loading weights {bar:40} {bytes}/{total_bytes} {eta}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+                ProgressStyle::with_template(
+                    "loading weights {bar:40} {bytes}/{total_bytes} {eta}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
             );
             bar
         } else {
@@ -82,7 +86,13 @@ impl CheckpointBackend {
         Ok(())
     }
 
-    fn load(&self, name: &str, expected: Option<&Shape>, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn load(
+        &self,
+        name: &str,
+        expected: Option<&Shape>,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let full = format!("{}{name}", self.prefix);
         let Some(info) = self.shards.info(&full) else {
             candle_core::bail!("missing tensor {full} in {}", self.shards.describe())
@@ -93,7 +103,10 @@ impl CheckpointBackend {
             .map(|p| p.display().to_string())
             .unwrap_or_default();
         if !is_float(info.dtype) {
-            candle_core::bail!("tensor {full} in {file} has dtype {:?}, expected a float type", info.dtype)
+            candle_core::bail!(
+                "tensor {full} in {file} has dtype {:?}, expected a float type",
+                info.dtype
+            )
         }
         if let Some(expected) = expected {
             if info.shape != expected.dims() {
@@ -107,7 +120,13 @@ impl CheckpointBackend {
         let mut tensor = self.shards.load(&full, dev)?;
         self.progress
             .inc(info.shape.iter().product::<usize>() as u64 * info.dtype.bitsize() as u64 / 8);
-        if let Some(delta) = self.lora.as_ref().map(|l| l.delta(name, dev)).transpose()?.flatten() {
+        if let Some(delta) = self
+            .lora
+            .as_ref()
+            .map(|l| l.delta(name, dev))
+            .transpose()?
+            .flatten()
+        {
             // Merge in f32 whatever the storage dtype, as peft's merge_and_unload does in the weight dtype
             // only after upcasting the update.
             tensor = (tensor.to_dtype(DType::F32)? + delta.to_dtype(DType::F32)?)?;
@@ -120,7 +139,14 @@ impl CheckpointBackend {
 }
 
 impl SimpleBackend for CheckpointBackend {
-    fn get(&self, s: Shape, name: &str, _: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         self.load(name, Some(&s), dtype, dev)
     }
 
@@ -137,7 +163,14 @@ impl SimpleBackend for CheckpointBackend {
 pub struct SharedBackend(pub Arc<CheckpointBackend>);
 
 impl SimpleBackend for SharedBackend {
-    fn get(&self, s: Shape, name: &str, h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         self.0.get(s, name, h, dtype, dev)
     }
 

@@ -244,7 +244,11 @@ impl Report {
                 f.text,
                 f.vision,
                 f.audio,
-                if *f == self.params { " (matches the config)" } else { " (DIFFERS from the config)" }
+                if *f == self.params {
+                    " (matches the config)"
+                } else {
+                    " (DIFFERS from the config)"
+                }
             ));
         }
         s.push_str(&format!(

@@ -56,20 +56,25 @@ impl LoraAdapter {
             path: config_path.clone(),
             source,
         })?;
-        let config: AdapterConfig = serde_json::from_str(&text).map_err(|e| WeightsError::BadFile {
-            path: config_path.clone(),
-            message: format!("invalid adapter config: {e}"),
-        })?;
+        let config: AdapterConfig =
+            serde_json::from_str(&text).map_err(|e| WeightsError::BadFile {
+                path: config_path.clone(),
+                message: format!("invalid adapter config: {e}"),
+            })?;
         if let Some(kind) = &config.peft_type {
             if kind != "LORA" {
-                return Err(err(format!("peft_type {kind} is not supported (only LORA)")));
+                return Err(err(format!(
+                    "peft_type {kind} is not supported (only LORA)"
+                )));
             }
         }
         if config.use_dora {
             return Err(err("DoRA adapters are not supported".into()));
         }
         if config.fan_in_fan_out {
-            return Err(err("fan_in_fan_out adapters (Conv1D layers) do not apply to this model".into()));
+            return Err(err(
+                "fan_in_fan_out adapters (Conv1D layers) do not apply to this model".into(),
+            ));
         }
         if config.r == 0 {
             return Err(err("r must be positive".into()));
@@ -146,8 +151,14 @@ impl LoraAdapter {
         let Some(pair) = self.pairs.get(name) else {
             return Ok(None);
         };
-        let a = pair.a.to_dtype(candle_core::DType::F32)?.to_device(device)?;
-        let b = pair.b.to_dtype(candle_core::DType::F32)?.to_device(device)?;
+        let a = pair
+            .a
+            .to_dtype(candle_core::DType::F32)?
+            .to_device(device)?;
+        let b = pair
+            .b
+            .to_dtype(candle_core::DType::F32)?
+            .to_device(device)?;
         Ok(Some((b.matmul(&a)? * pair.scale)?))
     }
 }
@@ -231,8 +242,14 @@ mod tests {
         let mut p = HashMap::new();
         p.insert("q_proj".to_string(), 8usize);
         p.insert("layers.0.self_attn.q_proj".to_string(), 2usize);
-        assert_eq!(pattern_value(&p, "model.layers.0.self_attn.q_proj"), Some(2));
-        assert_eq!(pattern_value(&p, "model.layers.1.self_attn.q_proj"), Some(8));
+        assert_eq!(
+            pattern_value(&p, "model.layers.0.self_attn.q_proj"),
+            Some(2)
+        );
+        assert_eq!(
+            pattern_value(&p, "model.layers.1.self_attn.q_proj"),
+            Some(8)
+        );
         assert_eq!(pattern_value(&p, "model.layers.1.self_attn.k_proj"), None);
     }
 }

@@ -38,14 +38,22 @@ impl RandomBackend {
         let mut hasher = std::collections::hash_map::DefaultHasher::new();
         (self.seed, name).hash(&mut hasher);
         let mut rng = rand::rngs::StdRng::seed_from_u64(hasher.finish());
-        let normal = Normal::new(0.0f32, std as f32).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let normal =
+            Normal::new(0.0f32, std as f32).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let values: Vec<f32> = (0..n).map(|_| normal.sample(&mut rng)).collect();
         Tensor::from_vec(values, dims, &Device::Cpu)
     }
 }
 
 impl SimpleBackend for RandomBackend {
-    fn get(&self, s: Shape, name: &str, _: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         self.draw(&s, name)?.to_dtype(dtype)?.to_device(dev)
     }
 

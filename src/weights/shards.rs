@@ -55,10 +55,11 @@ impl Shards {
             }
             // SAFETY: the file is mapped read-only; like every mmap-based loader we rely on it not
             // being truncated while the model is loaded.
-            let mmap = unsafe { MmapedSafetensors::new(file) }.map_err(|e| WeightsError::BadFile {
-                path: file.clone(),
-                message: format!("not a valid safetensors file: {e}"),
-            })?;
+            let mmap =
+                unsafe { MmapedSafetensors::new(file) }.map_err(|e| WeightsError::BadFile {
+                    path: file.clone(),
+                    message: format!("not a valid safetensors file: {e}"),
+                })?;
             for (name, _) in mmap.tensors() {
                 routing.insert(name, i);
             }
@@ -144,7 +145,10 @@ impl Shards {
 pub fn is_float(dtype: safetensors::Dtype) -> bool {
     matches!(
         dtype,
-        safetensors::Dtype::F32 | safetensors::Dtype::F16 | safetensors::Dtype::BF16 | safetensors::Dtype::F64
+        safetensors::Dtype::F32
+            | safetensors::Dtype::F16
+            | safetensors::Dtype::BF16
+            | safetensors::Dtype::F64
     )
 }
 
@@ -184,7 +188,9 @@ fn check_index_consistency(
         if found.and_then(|p| p.file_name()).and_then(|f| f.to_str()) != Some(file.as_str()) {
             return Err(WeightsError::BadFile {
                 path: index.to_path_buf(),
-                message: format!("tensor {name} is listed in {file} but that shard does not hold it"),
+                message: format!(
+                    "tensor {name} is listed in {file} but that shard does not hold it"
+                ),
             });
         }
     }
