@@ -1,6 +1,7 @@
 //! The thinker of Qwen2.5-Omni: one file per tower, TMRoPE, the fused forward.
 
 pub mod audio_encoder;
+pub mod fast_softmax;
 pub mod kv_cache;
 pub mod rope;
 pub mod text;

@@ -9,6 +9,7 @@
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Linear, RmsNorm, VarBuilder};
 
+use super::fast_softmax;
 use super::vision_windows::{frame_segments, rotary_positions, window_layout, Segment};
 use crate::config::VisionConfig;
 
@@ -98,14 +99,15 @@ impl Attention {
 /// taken in f32 as the reference does. Long segments are split into query chunks.
 fn attend(q: &Tensor, k: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
     let (g, h, l, _) = q.dims4()?;
-    let kt = k.t()?;
+    // A contiguous kᵀ is reused by every query chunk and multiplies faster than the strided view.
+    let kt = k.t()?.contiguous()?;
     let chunk = (SCORE_BUDGET / (g * h * l).max(1)).clamp(1, l);
     let mut parts = Vec::with_capacity(l.div_ceil(chunk));
     for start in (0..l).step_by(chunk) {
         let qc = q.narrow(2, start, chunk.min(l - start))?;
         let scores = qc.matmul(&kt)?;
         let dtype = scores.dtype();
-        let probs = candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
+        let probs = fast_softmax::softmax_last_dim(scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
         parts.push(probs.matmul(v)?);
     }
     if parts.len() == 1 {

@@ -1,0 +1,108 @@
+//! An in-place softmax over the last dimension for f32 CPU tensors: the attention-score softmax of the
+//! encoders, where candle's generic op (scalar libm `exp`, a fresh output buffer) costs more than the
+//! two matmuls around it. `exp` is Cephes' `expf` (≈1 ulp, as torch's vectorised one), written
+//! branch-free so it vectorises; other devices and dtypes use candle's op.
+
+use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
+
+/// softmax(x) along the last dimension; consumes `x` (its buffer is reused on the CPU).
+pub fn softmax_last_dim(x: Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == DType::F32 && x.is_contiguous() {
+        x.inplace_op1(&SoftmaxInPlace)?;
+        Ok(x)
+    } else {
+        candle_nn::ops::softmax_last_dim(&x)
+    }
+}
+
+struct SoftmaxInPlace;
+
+impl candle_core::InplaceOp1 for SoftmaxInPlace {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim-inplace"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> Result<()> {
+        let CpuStorage::F32(data) = storage else {
+            candle_core::bail!("softmax-last-dim-inplace: f32 only")
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("softmax-last-dim-inplace: contiguous input only")
+        };
+        let row = layout.dims().last().copied().unwrap_or(1).max(1);
+        let data = &mut data[start..end];
+        let rows = data.len() / row;
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rows.max(1));
+        let per_thread = rows.div_ceil(threads) * row;
+        std::thread::scope(|scope| {
+            for part in data.chunks_mut(per_thread.max(row)) {
+                scope.spawn(move || part.chunks_exact_mut(row).for_each(softmax_row));
+            }
+        });
+        Ok(())
+    }
+}
+
+fn softmax_row(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut lanes = [0f32; 8];
+    let mut chunks = row.chunks_exact_mut(8);
+    for chunk in &mut chunks {
+        for (x, acc) in chunk.iter_mut().zip(lanes.iter_mut()) {
+            *x = exp(*x - max);
+            *acc += *x;
+        }
+    }
+    for x in chunks.into_remainder() {
+        *x = exp(*x - max);
+        lanes[0] += *x;
+    }
+    let inv = 1.0 / lanes.iter().sum::<f32>();
+    for x in row.iter_mut() {
+        *x *= inv;
+    }
+}
+
+/// Cephes `expf`: n = round(x·log2 e) by the 1.5·2²³ trick, r = x − n·ln 2 in two parts, a degree-5
+/// polynomial, then scale by 2ⁿ through the exponent bits. Inputs are clamped to the finite range.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    const SHIFTER: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.0);
+    let t = x * std::f32::consts::LOG2_E + SHIFTER;
+    let n = t - SHIFTER;
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 5.000_000_1e-1;
+    let y = p * r * r + r + 1.0;
+    let scale = ((t.to_bits() as i32 - 0x4B40_0000 + 127) << 23) as u32;
+    y * f32::from_bits(scale)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn exp_is_within_two_ulp_of_libm() {
+        for i in 0..400_000 {
+            let x = -87.0 + i as f32 * 0.000_4;
+            let (a, b) = (exp(x), x.exp());
+            assert!(((a - b) / b).abs() < 2.5e-7, "x={x}: {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn matches_candle_softmax() {
+        let x = Tensor::randn(0f32, 4.0, (3, 5, 37), &Device::Cpu).unwrap();
+        let expected = candle_nn::ops::softmax_last_dim(&x).unwrap();
+        let got = softmax_last_dim(x.copy().unwrap()).unwrap();
+        let err = crate::tensor_util::rel_l2(&got, &expected).unwrap();
+        assert!(err < 1e-6, "{err}");
+        let sums = got.sum(2).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
+    }
+}
