@@ -67,6 +67,14 @@ pub fn decode_image(
         format: format_name(format).to_string(),
         detail: e.to_string(),
     };
+    if format == ImageFormat::Jpeg && !jpeg_has_end_marker(bytes) {
+        // zune-jpeg fills a cut-off scan with grey; PIL refuses it ("image file is truncated").
+        return Err(VisionError::Corrupt {
+            origin,
+            format: "JPEG".into(),
+            detail: "truncated: no end-of-image marker after the scan data".into(),
+        });
+    }
     let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
     let mut image_limits = image::Limits::default();
     image_limits.max_image_width = Some(limits.max_side);
@@ -91,6 +99,17 @@ fn detect_format(bytes: &[u8], origin: &str) -> Result<ImageFormat, VisionError>
         Ok(f @ (ImageFormat::Jpeg | ImageFormat::Png | ImageFormat::WebP | ImageFormat::Bmp)) => Ok(f),
         Ok(other) => Err(unsupported(format!("{other:?}"))),
         Err(_) => Err(unsupported("unrecognised file signature".into())),
+    }
+}
+
+/// Whether an EOI marker (FF D9) follows the last start-of-scan (FF DA). Inside entropy-coded data
+/// 0xFF is always followed by 0x00 or a restart marker, so neither pair can occur there; markers of an
+/// EXIF thumbnail come before the main image's scans.
+fn jpeg_has_end_marker(bytes: &[u8]) -> bool {
+    let last = |pair: [u8; 2]| bytes.windows(2).rposition(|w| w == pair);
+    match (last([0xFF, 0xDA]), last([0xFF, 0xD9])) {
+        (Some(sos), Some(eoi)) => eoi > sos,
+        _ => false,
     }
 }
 
