@@ -16,7 +16,11 @@ fn crc32(bytes: &[u8]) -> u32 {
     for &b in bytes {
         crc ^= u32::from(b);
         for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
         }
     }
     !crc
@@ -87,7 +91,14 @@ fn decompression_bomb_headers_are_refused_before_decoding() {
     ] {
         let err = decode_image(&bytes, name, &limits()).unwrap_err();
         assert!(
-            matches!(err, VisionError::TooLarge { width: 20_000, height: 20_000, .. }),
+            matches!(
+                err,
+                VisionError::TooLarge {
+                    width: 20_000,
+                    height: 20_000,
+                    ..
+                }
+            ),
             "{name}: {err}"
         );
         let msg = err.to_string();
@@ -103,10 +114,16 @@ fn zero_size_inputs_are_refused() {
     let err = decode_image(&[], "empty.jpg", &limits()).unwrap_err();
     assert!(matches!(err, VisionError::Empty { .. }), "{err}");
     assert!(err.to_string().contains("empty.jpg"), "{err}");
-    for (bytes, name) in [(png_header(0, 0), "zero.png"), (bmp_header(0, 5), "zero.bmp")] {
+    for (bytes, name) in [
+        (png_header(0, 0), "zero.png"),
+        (bmp_header(0, 5), "zero.bmp"),
+    ] {
         let err = decode_image(&bytes, name, &limits()).unwrap_err();
         assert!(
-            matches!(err, VisionError::ZeroSize { .. } | VisionError::Corrupt { .. }),
+            matches!(
+                err,
+                VisionError::ZeroSize { .. } | VisionError::Corrupt { .. }
+            ),
             "{name}: {err}"
         );
         assert!(err.to_string().contains(name), "{err}");
@@ -125,7 +142,10 @@ fn corrupt_files_are_refused() {
     }
     let err = decode_image(&bad, "bad.png", &limits()).unwrap_err();
     assert!(matches!(err, VisionError::Corrupt { .. }), "{err}");
-    assert!(err.to_string().contains("bad.png") && err.to_string().contains("PNG"), "{err}");
+    assert!(
+        err.to_string().contains("bad.png") && err.to_string().contains("PNG"),
+        "{err}"
+    );
 
     let truncated = &good[..good.len() / 2];
     let err = decode_image(truncated, "half.png", &limits()).unwrap_err();
@@ -134,22 +154,34 @@ fn corrupt_files_are_refused() {
     // A JPEG cut in the middle of its scan (PIL: "image file is truncated").
     let jpeg_full = std::fs::read(fixture("cases/vision_resize_1600x900/image.jpg")).unwrap();
     let err = decode_image(&jpeg_full[..jpeg_full.len() / 2], "half.jpg", &limits()).unwrap_err();
-    assert!(err.to_string().contains("truncated") && err.to_string().contains("half.jpg"), "{err}");
+    assert!(
+        err.to_string().contains("truncated") && err.to_string().contains("half.jpg"),
+        "{err}"
+    );
 
     // A JPEG cut right after its header: no scan data at all.
     let jpeg = std::fs::read(fixture("cases/vision_resize_1600x900/image.jpg")).unwrap();
     let sos = jpeg.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap();
     let err = decode_image(&jpeg[..sos], "cut.jpg", &limits()).unwrap_err();
     assert!(matches!(err, VisionError::Corrupt { .. }), "{err}");
-    assert!(err.to_string().contains("cut.jpg") && err.to_string().contains("JPEG"), "{err}");
+    assert!(
+        err.to_string().contains("cut.jpg") && err.to_string().contains("JPEG"),
+        "{err}"
+    );
 }
 
 #[test]
 fn unsupported_formats_are_named() {
     let gif = b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec();
     let err = decode_image(&gif, "anim.gif", &limits()).unwrap_err();
-    assert!(matches!(err, VisionError::UnsupportedFormat { .. }), "{err}");
-    assert!(err.to_string().contains("Gif") && err.to_string().contains("anim.gif"), "{err}");
+    assert!(
+        matches!(err, VisionError::UnsupportedFormat { .. }),
+        "{err}"
+    );
+    assert!(
+        err.to_string().contains("Gif") && err.to_string().contains("anim.gif"),
+        "{err}"
+    );
     let tiff = b"II*\x00\x08\x00\x00\x00".to_vec();
     let err = decode_image(&tiff, "scan.tif", &limits()).unwrap_err();
     assert!(err.to_string().contains("Tiff"), "{err}");
@@ -163,14 +195,19 @@ fn one_pixel_image_is_upscaled_like_the_reference() {
     let pixel = image::RgbImage::from_pixel(1, 1, image::Rgb([10, 200, 30]));
     let image = decode_image(&encode_png(&pixel), "dot.png", &limits()).unwrap();
     let processor = ImageProcessor::from_model_dir(&fixture("models/tiny-omni")).unwrap();
-    let input = processor.preprocess(&image, PixelBounds::default(), "dot.png").unwrap();
+    let input = processor
+        .preprocess(&image, PixelBounds::default(), "dot.png")
+        .unwrap();
     assert_eq!(input.grid_thw, vec![[1, 4, 4]]);
     // Each row is C × T × 14 × 14: per channel one value, the reference's -1.6462783 for red 10.
     let red = input.pixel_values[0];
     assert!((red - -1.646_278_3).abs() < 1e-6, "{red}");
     for row in input.pixel_values.chunks_exact(input.row_len) {
         for (c, plane) in row.chunks_exact(2 * 196).enumerate() {
-            assert!(plane.iter().all(|&v| v == plane[0]), "channel {c} is not constant");
+            assert!(
+                plane.iter().all(|&v| v == plane[0]),
+                "channel {c} is not constant"
+            );
         }
     }
 }
@@ -180,11 +217,18 @@ fn extreme_aspect_ratio_is_refused_like_the_reference() {
     let strip = image::RgbImage::new(201, 1);
     let image = decode_image(&encode_png(&strip), "strip.png", &limits()).unwrap();
     let processor = ImageProcessor::default();
-    let err = processor.preprocess(&image, PixelBounds::default(), "strip.png").unwrap_err();
+    let err = processor
+        .preprocess(&image, PixelBounds::default(), "strip.png")
+        .unwrap_err();
     assert!(matches!(err, VisionError::AspectRatio { .. }), "{err}");
-    assert!(err.to_string().contains("strip.png") && err.to_string().contains("200"), "{err}");
+    assert!(
+        err.to_string().contains("strip.png") && err.to_string().contains("200"),
+        "{err}"
+    );
     // 200:1 is still accepted (transformers: grid (1, 2, 58)).
     let strip = image::RgbImage::new(200, 1);
-    let input = processor.preprocess(&strip, PixelBounds::default(), "ok.png").unwrap();
+    let input = processor
+        .preprocess(&strip, PixelBounds::default(), "ok.png")
+        .unwrap();
     assert_eq!(input.grid_thw, vec![[1, 2, 58]]);
 }

@@ -16,9 +16,10 @@ const TOLERANCE: f64 = 1e-4;
 fn encoder(model: &str) -> VisionEncoder {
     let dir = fixture(&format!("models/{model}"));
     let config = ModelConfig::from_file(&dir.join("config.json")).unwrap();
-    let index: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("model.safetensors.index.json")).unwrap())
-            .unwrap();
+    let index: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("model.safetensors.index.json")).unwrap(),
+    )
+    .unwrap();
     let mut shards: Vec<PathBuf> = index["weight_map"]
         .as_object()
         .unwrap()
@@ -27,7 +28,8 @@ fn encoder(model: &str) -> VisionEncoder {
         .collect();
     shards.sort();
     shards.dedup();
-    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&shards, DType::F32, &Device::Cpu).unwrap() };
+    let vb =
+        unsafe { VarBuilder::from_mmaped_safetensors(&shards, DType::F32, &Device::Cpu).unwrap() };
     VisionEncoder::new(&config.thinker.vision_config, vb.pp("thinker").pp("visual")).unwrap()
 }
 
@@ -79,7 +81,11 @@ fn clips_match_transformers() {
 #[test]
 fn several_inputs_in_one_forward_equal_separate_runs() {
     let enc = encoder("tiny-omni");
-    let names = ["vision_img_196x112", "vision_video_3f", "vision_img_168x140"];
+    let names = [
+        "vision_img_196x112",
+        "vision_video_3f",
+        "vision_img_168x140",
+    ];
     let cases: Vec<_> = names.iter().map(|n| case(n)).collect();
     let pixels = Tensor::cat(&cases.iter().map(|c| c.0.clone()).collect::<Vec<_>>(), 0).unwrap();
     let grid: Vec<[usize; 3]> = cases.iter().flat_map(|c| c.1.clone()).collect();
@@ -95,7 +101,9 @@ fn bad_inputs_are_refused() {
     let (pixels, grid, _) = case("vision_img_196x112");
     let err = enc.forward(&pixels, &[[1, 8, 10]]).unwrap_err();
     assert!(err.to_string().contains("rows"), "{err}");
-    let err = enc.forward(&pixels.narrow(1, 0, 100).unwrap(), &grid).unwrap_err();
+    let err = enc
+        .forward(&pixels.narrow(1, 0, 100).unwrap(), &grid)
+        .unwrap_err();
     assert!(err.to_string().contains("1176"), "{err}");
     let err = enc.forward(&pixels, &[[1, 7, 16]]).unwrap_err();
     assert!(err.to_string().contains("spatial_merge_size"), "{err}");
@@ -110,5 +118,9 @@ fn missing_weights_name_the_tensor() {
     let err = VisionEncoder::new(&config.thinker.vision_config, vb.pp("thinker").pp("visual"))
         .err()
         .expect("an empty checkpoint has no vision weights");
-    assert!(err.to_string().contains("thinker.visual.patch_embed.proj.weight"), "{err}");
+    assert!(
+        err.to_string()
+            .contains("thinker.visual.patch_embed.proj.weight"),
+        "{err}"
+    );
 }

@@ -43,7 +43,11 @@ fn image_case(name: &str) -> (f64, bool) {
     let conv: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&conv_path).unwrap()).unwrap();
     let file = conv[0]["content"][0]["image"].as_str().unwrap();
-    let image = load_image(&fixture(&format!("cases/{name}/{file}")), &DecodeLimits::default()).unwrap();
+    let image = load_image(
+        &fixture(&format!("cases/{name}/{file}")),
+        &DecodeLimits::default(),
+    )
+    .unwrap();
     let got = processor
         .preprocess(&image, overrides(&case, "images_kwargs"), file)
         .unwrap();
@@ -95,7 +99,11 @@ fn clips_match_the_video_processor() {
             .preprocess(&frames, fps, overrides(&case, "videos_kwargs"), name)
             .unwrap();
         let r = reference(&format!("cases/{name}/reference.safetensors"));
-        let err = rel_l2(&got.input.to_tensor(&Device::Cpu).unwrap(), &r["pixel_values_videos"]).unwrap();
+        let err = rel_l2(
+            &got.input.to_tensor(&Device::Cpu).unwrap(),
+            &r["pixel_values_videos"],
+        )
+        .unwrap();
         println!("{name}: pixel_values_videos rel L2 {err:.3e}");
         assert_eq!(got.input.grid_thw, grid_of(&r["video_grid_thw"]), "{name}");
         assert!(err < 1e-6, "{name}: rel L2 {err:.3e}");
@@ -126,7 +134,9 @@ fn per_request_bounds_trade_detail_for_tokens() {
         &DecodeLimits::default(),
     )
     .unwrap();
-    let full = processor.preprocess(&image, PixelBounds::default(), "cam").unwrap();
+    let full = processor
+        .preprocess(&image, PixelBounds::default(), "cam")
+        .unwrap();
     assert_eq!(full.grid_thw, vec![[1, 64, 114]]);
     let small = PixelBounds {
         min_pixels: None,

@@ -11,7 +11,9 @@ use candle_nn::VarBuilder;
 use crate::config::ModelConfig;
 use crate::dump::Dump;
 use crate::model::vision_encoder::VisionEncoder;
-use crate::vision::{load_image, DecodeLimits, ImageProcessor, PixelBounds, VideoProcessor, VisionInput};
+use crate::vision::{
+    load_image, DecodeLimits, ImageProcessor, PixelBounds, VideoProcessor, VisionInput,
+};
 
 #[derive(Debug, clap::Args)]
 pub struct ImageFeaturesArgs {
@@ -79,7 +81,14 @@ pub fn run(args: ImageFeaturesArgs) -> anyhow::Result<()> {
             }
         }
         let input = input.expect("at least one image was processed");
-        record(&mut dump, &input, encoder.as_ref(), "pixel_values", "image_grid_thw", "image_embeds")?;
+        record(
+            &mut dump,
+            &input,
+            encoder.as_ref(),
+            "pixel_values",
+            "image_grid_thw",
+            "image_embeds",
+        )?;
     }
 
     if !args.frames.is_empty() {
@@ -146,7 +155,10 @@ fn load_encoder(dir: &Path) -> anyhow::Result<VisionEncoder> {
     // SAFETY: the checkpoint files are memory-mapped read-only and not modified while in use.
     let vb = unsafe { VarBuilder::from_mmaped_safetensors(&shards, DType::F32, &Device::Cpu)? };
     let prefix = format!("{}visual", config.kind.weight_prefix());
-    Ok(VisionEncoder::new(&config.thinker.vision_config, vb.pp(prefix))?)
+    Ok(VisionEncoder::new(
+        &config.thinker.vision_config,
+        vb.pp(prefix),
+    )?)
 }
 
 /// The shard list of `model.safetensors.index.json`, else `model.safetensors`.
@@ -174,5 +186,8 @@ fn safetensors_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     if single.exists() {
         return Ok(vec![single]);
     }
-    bail!("{}: no model.safetensors or model.safetensors.index.json", dir.display())
+    bail!(
+        "{}: no model.safetensors or model.safetensors.index.json",
+        dir.display()
+    )
 }

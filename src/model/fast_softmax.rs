@@ -32,7 +32,9 @@ impl candle_core::InplaceOp1 for SoftmaxInPlace {
         let row = layout.dims().last().copied().unwrap_or(1).max(1);
         let data = &mut data[start..end];
         let rows = data.len() / row;
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rows.max(1));
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(rows.max(1));
         let per_thread = rows.div_ceil(threads) * row;
         std::thread::scope(|scope| {
             for part in data.chunks_mut(per_thread.max(row)) {
@@ -75,7 +77,7 @@ fn exp(x: f32) -> f32 {
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
         + 1.666_666_5e-1)
         * r
-        + 5.000_000_1e-1;
+        + 0.5;
     let y = p * r * r + r + 1.0;
     let scale = ((t.to_bits() as i32 - 0x4B40_0000 + 127) << 23) as u32;
     y * f32::from_bits(scale)
@@ -102,7 +104,13 @@ mod tests {
         let got = softmax_last_dim(x.copy().unwrap()).unwrap();
         let err = crate::tensor_util::rel_l2(&got, &expected).unwrap();
         assert!(err < 1e-6, "{err}");
-        let sums = got.sum(2).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let sums = got
+            .sum(2)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-5));
     }
 }

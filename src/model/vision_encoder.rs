@@ -81,7 +81,10 @@ impl Attention {
                     .contiguous()
             };
             let out = attend(&(take(&q)? * scale)?, &take(&k)?, &take(&v)?)?;
-            outputs.push(out.transpose(1, 2)?.reshape((group.count * group.len, hidden))?);
+            outputs.push(
+                out.transpose(1, 2)?
+                    .reshape((group.count * group.len, hidden))?,
+            );
         }
         let mut out = if outputs.len() == 1 {
             outputs.pop().expect("one group")
@@ -107,7 +110,8 @@ fn attend(q: &Tensor, k: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
         let qc = q.narrow(2, start, chunk.min(l - start))?;
         let scores = qc.matmul(&kt)?;
         let dtype = scores.dtype();
-        let probs = fast_softmax::softmax_last_dim(scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
+        let probs =
+            fast_softmax::softmax_last_dim(scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
         parts.push(probs.matmul(v)?);
     }
     if parts.len() == 1 {
@@ -246,7 +250,13 @@ struct Block {
 }
 
 impl Block {
-    fn forward(&self, x: &Tensor, rope: &Rope, full: &SegmentPlan, windows: &SegmentPlan) -> Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        rope: &Rope,
+        full: &SegmentPlan,
+        windows: &SegmentPlan,
+    ) -> Result<Tensor> {
         let plan = if self.full_attention { full } else { windows };
         let x = (x + self.attn.forward(&self.norm1.forward(x)?, rope, plan)?)?;
         Ok((&x + self.mlp.forward(&self.norm2.forward(&x)?)?)?)
@@ -265,7 +275,10 @@ impl Merger {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let x = self.ln_q.forward(x)?;
         let rows = x.elem_count() / self.merged;
-        let x = self.fc1.forward(&x.reshape((rows, self.merged))?)?.gelu_erf()?;
+        let x = self
+            .fc1
+            .forward(&x.reshape((rows, self.merged))?)?
+            .gelu_erf()?;
         self.fc2.forward(&x)
     }
 }
@@ -365,9 +378,12 @@ impl VisionEncoder {
     fn check_input(&self, pixel_values: &Tensor, grid_thw: &[[usize; 3]]) -> Result<()> {
         let c = &self.cfg;
         let row_len = c.in_channels * c.temporal_patch_size * c.patch_size * c.patch_size;
-        let (rows, len) = pixel_values
-            .dims2()
-            .map_err(|_| VisionEncoderError::Input(format!("pixel_values must be 2-D, got {:?}", pixel_values.shape())))?;
+        let (rows, len) = pixel_values.dims2().map_err(|_| {
+            VisionEncoderError::Input(format!(
+                "pixel_values must be 2-D, got {:?}",
+                pixel_values.shape()
+            ))
+        })?;
         if len != row_len {
             return Err(VisionEncoderError::Input(format!(
                 "pixel_values rows have {len} values, the config needs C·T·P·P = {row_len}"
@@ -377,7 +393,10 @@ impl VisionEncoder {
             return Err(VisionEncoderError::Input("grid_thw is empty".into()));
         }
         let m = c.spatial_merge_size;
-        if let Some(g) = grid_thw.iter().find(|g| g.contains(&0) || g[1] % m != 0 || g[2] % m != 0) {
+        if let Some(g) = grid_thw
+            .iter()
+            .find(|g| g.contains(&0) || g[1] % m != 0 || g[2] % m != 0)
+        {
             return Err(VisionEncoderError::Input(format!(
                 "grid {g:?} must be positive with h and w multiples of spatial_merge_size {m}"
             )));

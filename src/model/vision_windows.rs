@@ -125,7 +125,16 @@ mod tests {
     #[test]
     fn positions_follow_merge_blocks() {
         let pos = rotary_positions(&[[1, 2, 4]], 2);
-        let expected = [[0, 0], [0, 1], [1, 0], [1, 1], [0, 2], [0, 3], [1, 2], [1, 3]];
+        let expected = [
+            [0, 0],
+            [0, 1],
+            [1, 0],
+            [1, 1],
+            [0, 2],
+            [0, 3],
+            [1, 2],
+            [1, 3],
+        ];
         assert_eq!(pos, expected);
         assert_eq!(rotary_positions(&[[2, 2, 2]], 2).len(), 8);
     }

@@ -96,7 +96,9 @@ fn detect_format(bytes: &[u8], origin: &str) -> Result<ImageFormat, VisionError>
         detail,
     };
     match image::guess_format(bytes) {
-        Ok(f @ (ImageFormat::Jpeg | ImageFormat::Png | ImageFormat::WebP | ImageFormat::Bmp)) => Ok(f),
+        Ok(f @ (ImageFormat::Jpeg | ImageFormat::Png | ImageFormat::WebP | ImageFormat::Bmp)) => {
+            Ok(f)
+        }
         Ok(other) => Err(unsupported(format!("{other:?}"))),
         Err(_) => Err(unsupported("unrecognised file signature".into())),
     }
@@ -143,7 +145,10 @@ fn check_dimensions(
         limit,
     };
     if width > limits.max_side || height > limits.max_side {
-        return Err(too_large(format!("at most {} pixels a side", limits.max_side)));
+        return Err(too_large(format!(
+            "at most {} pixels a side",
+            limits.max_side
+        )));
     }
     if u64::from(width) * u64::from(height) > limits.max_pixels {
         return Err(too_large(format!("at most {} pixels", limits.max_pixels)));
@@ -239,7 +244,11 @@ mod tests {
             for v in 0..=255u32 {
                 let exact = (v * a + 255 * (255 - a)) as f64 / 255.0;
                 let expected = (exact + 0.5).floor() as u8;
-                assert_eq!(composite_on_white(v as u8, a as u8), expected, "v={v} a={a}");
+                assert_eq!(
+                    composite_on_white(v as u8, a as u8),
+                    expected,
+                    "v={v} a={a}"
+                );
             }
         }
     }
@@ -263,14 +272,15 @@ mod tests {
         let rgb = decode_image(&bytes, "g.png", &DecodeLimits::default()).unwrap();
         assert_eq!(rgb.into_raw(), vec![7, 7, 7, 250, 250, 250]);
 
-        let grey16 = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(2, 1, vec![179, 18176])
-            .unwrap();
+        let grey16 =
+            image::ImageBuffer::<image::Luma<u16>, _>::from_raw(2, 1, vec![179, 18176]).unwrap();
         let bytes = encode(DynamicImage::ImageLuma16(grey16), ImageFormat::Png);
         let rgb = decode_image(&bytes, "g16.png", &DecodeLimits::default()).unwrap();
         assert_eq!(rgb.into_raw(), vec![179, 179, 179, 255, 255, 255]);
 
-        let rgb16 = image::ImageBuffer::<image::Rgb<u16>, _>::from_raw(1, 1, vec![31010, 33542, 49490])
-            .unwrap();
+        let rgb16 =
+            image::ImageBuffer::<image::Rgb<u16>, _>::from_raw(1, 1, vec![31010, 33542, 49490])
+                .unwrap();
         let bytes = encode(DynamicImage::ImageRgb16(rgb16), ImageFormat::Png);
         let rgb = decode_image(&bytes, "c16.png", &DecodeLimits::default()).unwrap();
         assert_eq!(rgb.into_raw(), vec![121, 131, 193]);
@@ -285,7 +295,17 @@ mod tests {
             ..DecodeLimits::default()
         };
         let err = decode_image(&bytes, "cam.bmp", &limits).unwrap_err();
-        assert!(matches!(err, VisionError::TooLarge { width: 40, height: 30, .. }), "{err}");
+        assert!(
+            matches!(
+                err,
+                VisionError::TooLarge {
+                    width: 40,
+                    height: 30,
+                    ..
+                }
+            ),
+            "{err}"
+        );
         assert!(err.to_string().contains("cam.bmp"), "{err}");
     }
 }

@@ -45,7 +45,9 @@ pub enum VisionError {
         height: u32,
         limit: String,
     },
-    #[error("{origin}: aspect ratio {ratio:.1} of a {width}x{height} image exceeds 200 (smart_resize)")]
+    #[error(
+        "{origin}: aspect ratio {ratio:.1} of a {width}x{height} image exceeds 200 (smart_resize)"
+    )]
     AspectRatio {
         origin: String,
         width: usize,

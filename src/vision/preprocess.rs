@@ -51,7 +51,10 @@ impl VisionInput {
 
     /// Appends another input's patches (several images in one request).
     pub fn append(&mut self, other: VisionInput) {
-        assert_eq!(self.row_len, other.row_len, "patch rows of one processor have one length");
+        assert_eq!(
+            self.row_len, other.row_len,
+            "patch rows of one processor have one length"
+        );
         self.pixel_values.extend(other.pixel_values);
         self.grid_thw.extend(other.grid_thw);
     }
@@ -153,7 +156,10 @@ impl PatchSettings {
         let filter = if cfg.bool("do_resize")?.unwrap_or(true) {
             let code = cfg.int("resample")?.unwrap_or(3);
             Some(Filter::from_pil_code(code).ok_or_else(|| {
-                cfg.invalid("resample", format!("PIL filter {code} is not supported (1–7; NEAREST is not)"))
+                cfg.invalid(
+                    "resample",
+                    format!("PIL filter {code} is not supported (1–7; NEAREST is not)"),
+                )
             })?)
         } else {
             None
@@ -208,7 +214,11 @@ impl PatchSettings {
     }
 
     /// The pixel bounds with a request's overrides applied, checked as the processor checks them.
-    pub fn bounds(&self, overrides: PixelBounds, origin: &str) -> Result<(usize, usize), VisionError> {
+    pub fn bounds(
+        &self,
+        overrides: PixelBounds,
+        origin: &str,
+    ) -> Result<(usize, usize), VisionError> {
         let min = overrides.min_pixels.unwrap_or(self.min_pixels);
         let max = overrides.max_pixels.unwrap_or(self.max_pixels);
         let invalid = |field: &str, message: String| VisionError::Config {
@@ -223,7 +233,10 @@ impl PatchSettings {
             return Err(invalid("max_pixels", "must be positive".into()));
         }
         if min > max {
-            return Err(invalid("min_pixels", format!("{min} exceeds max_pixels {max}")));
+            return Err(invalid(
+                "min_pixels",
+                format!("{min} exceeds max_pixels {max}"),
+            ));
         }
         Ok((min, max))
     }
@@ -323,7 +336,10 @@ pub(crate) fn patchify(
         settings.merge_size,
         settings.temporal_patch_size,
     );
-    assert!(frames.len() % t == 0, "frame count is a multiple of temporal_patch_size");
+    assert!(
+        frames.len() % t == 0,
+        "frame count is a multiple of temporal_patch_size"
+    );
     assert!(
         height % (p * m) == 0 && width % (p * m) == 0,
         "frame sides are multiples of patch_size·merge_size"
@@ -339,7 +355,8 @@ pub(crate) fn patchify(
                         for (c, table) in lut.iter().enumerate() {
                             for frame in step {
                                 for y in y0..y0 + p {
-                                    let row = &frame[(y * width + x0) * 3..(y * width + x0 + p) * 3];
+                                    let row =
+                                        &frame[(y * width + x0) * 3..(y * width + x0 + p) * 3];
                                     out.extend(row.chunks_exact(3).map(|px| table[px[c] as usize]));
                                 }
                             }
@@ -478,9 +495,9 @@ impl ConfigReader<'_> {
     fn usize(&self, field: &str) -> Result<Option<usize>, VisionError> {
         self.get(field)
             .map(|v| {
-                v.as_u64()
-                    .map(|n| n as usize)
-                    .ok_or_else(|| self.invalid(field, format!("expected a non-negative integer, got {v}")))
+                v.as_u64().map(|n| n as usize).ok_or_else(|| {
+                    self.invalid(field, format!("expected a non-negative integer, got {v}"))
+                })
             })
             .transpose()
     }
@@ -490,7 +507,9 @@ impl ConfigReader<'_> {
             .map(|v| {
                 v.as_f64()
                     .filter(|x| x.is_finite() && *x > 0.0)
-                    .ok_or_else(|| self.invalid(field, format!("expected a positive number, got {v}")))
+                    .ok_or_else(|| {
+                        self.invalid(field, format!("expected a positive number, got {v}"))
+                    })
             })
             .transpose()
     }
@@ -536,7 +555,10 @@ mod tests {
         assert_eq!(smart_resize(1, 1, f, min, max).unwrap(), (56, 56));
         // Banker's rounding: 42/28 = 1.5 → 2, 70/28 = 2.5 → 2.
         assert_eq!(smart_resize(42, 70, f, min, max).unwrap(), (56, 56));
-        assert_eq!(smart_resize(112, 168, f, 100352, 602112).unwrap(), (280, 392));
+        assert_eq!(
+            smart_resize(112, 168, f, 100352, 602112).unwrap(),
+            (280, 392)
+        );
         assert_eq!(smart_resize(4000, 6000, f, min, max).unwrap(), (2912, 4368));
         assert!(matches!(
             smart_resize(10, 2100, f, min, max),
@@ -550,8 +572,8 @@ mod tests {
         let lut = p.settings.lookup(NormalizeOrder::RescaleThenNormalize);
         // numpy: (np.float32(np.float64(128) / 255) - np.float32(mean)) / np.float32(std)
         let x = (128f64 * (1.0 / 255.0)) as f32;
-        assert_eq!(lut[0][128], (x - 0.48145466f32) / 0.26862954f32);
-        assert_eq!(lut[2][0], (0f32 - 0.40821073f32) / 0.27577711f32);
+        assert_eq!(lut[0][128], (x - CLIP_MEAN[0] as f32) / CLIP_STD[0] as f32);
+        assert_eq!(lut[2][0], (0f32 - CLIP_MEAN[2] as f32) / CLIP_STD[2] as f32);
     }
 
     #[test]
@@ -587,7 +609,8 @@ mod tests {
         )
         .unwrap();
         assert_eq!((p.settings.min_pixels, p.settings.max_pixels), (100, 4000));
-        let err = ImageProcessor::from_config(&serde_json::json!({"resample": 0}), "cfg").unwrap_err();
+        let err =
+            ImageProcessor::from_config(&serde_json::json!({"resample": 0}), "cfg").unwrap_err();
         assert!(err.to_string().contains("resample"), "{err}");
         let err = ImageProcessor::from_config(&serde_json::json!({"image_mean": [1, 2]}), "cfg")
             .unwrap_err();

@@ -205,7 +205,11 @@ pub fn resize_rgb8(
     out_height: usize,
     filter: Filter,
 ) -> Vec<u8> {
-    assert_eq!(pixels.len(), width * height * 3, "RGB8 buffer of width·height·3 bytes");
+    assert_eq!(
+        pixels.len(),
+        width * height * 3,
+        "RGB8 buffer of width·height·3 bytes"
+    );
     assert!(
         width > 0 && height > 0 && out_width > 0 && out_height > 0,
         "resize sizes are positive"
@@ -224,7 +228,10 @@ pub fn resize_rgb8(
     }
     // Pillow ≥ 10 runs the vertical pass first when the height shrinks more than twice as much as
     // the width; the u8 rounding between passes makes the order visible.
-    let (dh, dw) = (height as i64 - out_height as i64, width as i64 - out_width as i64);
+    let (dh, dw) = (
+        height as i64 - out_height as i64,
+        width as i64 - out_width as i64,
+    );
     let horizontal_first = !(dh > 0 && dh > dw * 2);
     if !horizontal_first {
         let temp = vertical_pass(pixels, width, 0, &vertical);
@@ -307,7 +314,10 @@ mod tests {
                     .iter()
                     .map(|&w| i64::from(w))
                     .sum();
-                assert!((sum - (1 << PRECISION_BITS)).abs() <= taps as i64, "{inp}->{out} at {xx}");
+                assert!(
+                    (sum - (1 << PRECISION_BITS)).abs() <= taps as i64,
+                    "{inp}->{out} at {xx}"
+                );
             }
         }
     }

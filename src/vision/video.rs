@@ -28,7 +28,9 @@ impl VideoInput {
     /// Start time in seconds of each temporal step (k · second_per_grid).
     pub fn temporal_step_times_s(&self) -> Vec<f64> {
         let steps = self.input.grid_thw.first().map_or(0, |g| g[0]);
-        (0..steps).map(|k| k as f64 * self.second_per_grid).collect()
+        (0..steps)
+            .map(|k| k as f64 * self.second_per_grid)
+            .collect()
     }
 }
 
@@ -43,11 +45,15 @@ pub fn fps_from_timestamps(timestamps_s: &[f64]) -> Result<f64, VisionError> {
         message,
     };
     if timestamps_s.len() < 2 {
-        return Err(invalid("need at least two timestamps to derive a frame rate".into()));
+        return Err(invalid(
+            "need at least two timestamps to derive a frame rate".into(),
+        ));
     }
     let steps: Vec<f64> = timestamps_s.windows(2).map(|w| w[1] - w[0]).collect();
     if steps.iter().any(|d| !d.is_finite() || *d <= 0.0) {
-        return Err(invalid("timestamps must be finite and strictly increasing".into()));
+        return Err(invalid(
+            "timestamps must be finite and strictly increasing".into(),
+        ));
     }
     let mean = steps.iter().sum::<f64>() / steps.len() as f64;
     if steps.iter().any(|d| (d - mean).abs() > 0.1 * mean) {
@@ -173,7 +179,9 @@ mod tests {
     fn odd_count_repeats_the_last_frame() {
         let p = VideoProcessor::default();
         let frames: Vec<RgbImage> = (0..3).map(|i| frame(i * 100, 168, 112)).collect();
-        let v = p.preprocess(&frames, 2.0, PixelBounds::default(), "clip").unwrap();
+        let v = p
+            .preprocess(&frames, 2.0, PixelBounds::default(), "clip")
+            .unwrap();
         // SPEC: a 168×112 frame becomes 392×280 with the Omni video bounds.
         assert_eq!(v.input.grid_thw, vec![[2, 20, 28]]);
         assert_eq!(v.second_per_grid, 1.0);
@@ -192,14 +200,21 @@ mod tests {
     fn frames_must_share_a_size_and_fps_must_be_positive() {
         let p = VideoProcessor::default();
         let err = p
-            .preprocess(&[frame(0, 56, 56), frame(0, 28, 56)], 2.0, PixelBounds::default(), "clip")
+            .preprocess(
+                &[frame(0, 56, 56), frame(0, 28, 56)],
+                2.0,
+                PixelBounds::default(),
+                "clip",
+            )
             .unwrap_err();
         assert!(err.to_string().contains("frame 1"), "{err}");
         let err = p
             .preprocess(&[frame(0, 56, 56)], 0.0, PixelBounds::default(), "clip")
             .unwrap_err();
         assert!(err.to_string().contains("fps"), "{err}");
-        assert!(p.preprocess(&[], 2.0, PixelBounds::default(), "clip").is_err());
+        assert!(p
+            .preprocess(&[], 2.0, PixelBounds::default(), "clip")
+            .is_err());
     }
 
     #[test]
