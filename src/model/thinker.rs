@@ -1,1 +1,100 @@
-//! TODO(model): thinker
+//! The thinker: the towers together. Multimodal embeddings are scattered into the token embeddings at
+//! their placeholders (as `Qwen2_5OmniThinkerModel.forward`'s masked_scatter), the decoder runs on the
+//! 3-D positions of `get_rope_index`, and decoding continues at `cache length + rope_delta`.
+
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+
+use super::audio_encoder::AudioEncoder;
+use super::kv_cache::KvCache;
+use super::rope::RopeTokens;
+use super::text::{Positions3, TextModel};
+use super::vision_encoder::VisionEncoder;
+use crate::config::ThinkerConfig;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ThinkerError {
+    #[error("text decoder: {0}")]
+    Text(#[source] candle_core::Error),
+    #[error(transparent)]
+    Audio(#[from] super::audio_encoder::AudioEncoderError),
+    #[error(transparent)]
+    Vision(#[from] super::vision_encoder::VisionEncoderError),
+}
+
+pub struct Thinker {
+    pub text: TextModel,
+    pub audio: AudioEncoder,
+    pub vision: VisionEncoder,
+    config: ThinkerConfig,
+}
+
+impl Thinker {
+    /// `vb` rooted at the thinker (see `weights::Checkpoint::var_builder`): `model.*` + `lm_head`,
+    /// `audio_tower.*`, `visual.*`.
+    pub fn new(config: &ThinkerConfig, vb: VarBuilder) -> std::result::Result<Self, ThinkerError> {
+        Ok(Self {
+            text: TextModel::new(&config.text_config, vb.clone()).map_err(ThinkerError::Text)?,
+            audio: AudioEncoder::new(&config.audio_config, vb.pp("audio_tower"))?,
+            vision: VisionEncoder::new(&config.vision_config, vb.pp("visual"))?,
+            config: config.clone(),
+        })
+    }
+
+    /// The ids and settings of `get_rope_index`.
+    pub fn rope_tokens(&self, vision_start_token_id: u32) -> RopeTokens {
+        RopeTokens {
+            image_token_id: self.config.image_token_index,
+            video_token_id: self.config.video_token_index,
+            audio_token_id: self.config.audio_token_index,
+            vision_start_token_id: self.config.vision_start_token_id.unwrap_or(vision_start_token_id),
+            audio_start_token_id: self.config.audio_start_token_id,
+            spatial_merge_size: self.config.vision_config.spatial_merge_size,
+            position_id_per_seconds: self.config.position_id_per_seconds as i64,
+            seconds_per_chunk: self.config.seconds_per_chunk as i64,
+        }
+    }
+
+    pub fn config(&self) -> &ThinkerConfig {
+        &self.config
+    }
+
+    /// Prefill: the prompt's embeddings at its positions. Returns the final hidden states `[1, L, H]`.
+    pub fn prefill(&self, embeds: &Tensor, positions: &Positions3, cache: &mut KvCache) -> Result<Tensor> {
+        self.text.forward(embeds, positions, cache)
+    }
+
+    /// Logits (f32, `[vocab]`) of the last row of `hidden` `[1, L, H]`.
+    pub fn last_logits(&self, hidden: &Tensor) -> Result<Vec<f32>> {
+        let (_, l, _) = hidden.dims3()?;
+        self.text.logits(&hidden.narrow(1, l - 1, 1)?)?.flatten_all()?.to_vec1()
+    }
+
+    /// A decoder that continues after a prefill of the prompt.
+    pub fn decoder<'a>(&'a self, cache: &'a mut KvCache, rope_delta: i64) -> ThinkerDecoder<'a> {
+        ThinkerDecoder {
+            thinker: self,
+            cache,
+            rope_delta,
+        }
+    }
+}
+
+/// Feeds one token at a time; the position of a new token is (tokens cached) + rope_delta on all
+/// three axes (`compute_3d_position_ids` during decoding).
+pub struct ThinkerDecoder<'a> {
+    thinker: &'a Thinker,
+    cache: &'a mut KvCache,
+    rope_delta: i64,
+}
+
+impl crate::generate::Decoder for ThinkerDecoder<'_> {
+    type Error = candle_core::Error;
+
+    fn step(&mut self, token: u32) -> Result<Vec<f32>> {
+        let embeds = self.thinker.text.embed(&[token])?;
+        let pos = Positions3::text(self.cache.seq_len() as i64 + self.rope_delta, 1);
+        let hidden = self.thinker.text.forward(&embeds, &pos, self.cache)?;
+        self.thinker.last_logits(&hidden)
+    }
+}
