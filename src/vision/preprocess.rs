@@ -572,8 +572,8 @@ mod tests {
         let lut = p.settings.lookup(NormalizeOrder::RescaleThenNormalize);
         // numpy: (np.float32(np.float64(128) / 255) - np.float32(mean)) / np.float32(std)
         let x = (128f64 * (1.0 / 255.0)) as f32;
-        assert_eq!(lut[0][128], (x - 0.48145466f32) / 0.26862954f32);
-        assert_eq!(lut[2][0], (0f32 - 0.40821073f32) / 0.27577711f32);
+        assert_eq!(lut[0][128], (x - CLIP_MEAN[0] as f32) / CLIP_STD[0] as f32);
+        assert_eq!(lut[2][0], (0f32 - CLIP_MEAN[2] as f32) / CLIP_STD[2] as f32);
     }
 
     #[test]
