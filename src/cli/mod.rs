@@ -9,6 +9,7 @@ pub mod generate;
 pub mod image_features;
 pub mod inspect;
 pub mod modulate;
+pub mod plan;
 pub mod plot;
 pub mod serve;
 
@@ -17,7 +18,11 @@ use clap::{Parser, Subcommand};
 pub use common::ModelArgs;
 
 #[derive(Debug, Parser)]
-#[command(name = "echovla", version, about = "Inference server for a user-aware driving VLA")]
+#[command(
+    name = "echovla",
+    version,
+    about = "Inference server for a user-aware driving VLA"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -29,6 +34,8 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Generate text from a prompt or a multimodal conversation file.
     Generate(generate::GenerateArgs),
+    /// Plan a trajectory from a camera image and a spoken command (the demo model without --model).
+    Plan(plan::PlanArgs),
     /// Log-mel features (and, with --model, audio embeddings) of a WAV or raw PCM file.
     AudioFeatures(audio_features::AudioFeaturesArgs),
     /// Preprocess images / frames and run the vision encoder.
@@ -51,6 +58,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Inspect(args) => inspect::run(args),
         Command::Generate(args) => generate::run(args),
+        Command::Plan(args) => plan::run(args),
         Command::AudioFeatures(args) => audio_features::run(args),
         Command::ImageFeatures(args) => image_features::run(args),
         Command::Arousal(args) => arousal::run(args),

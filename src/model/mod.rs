@@ -2,6 +2,7 @@
 
 pub mod audio_encoder;
 pub mod audio_stream;
+pub mod fast_softmax;
 pub mod kv_cache;
 pub mod rope;
 pub mod text;
