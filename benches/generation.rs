@@ -12,7 +12,8 @@ use echovla::pipeline::Pipeline;
 use echovla::prompt::tokenizer::Tokenizer;
 
 /// A canonical plan, used to walk the grammar through realistic states.
-const PLAN: &str = "Audio analysis: The user says turn left, fast and loud.\nEmotion: urgent\nArousal: 0.82\n\
+const PLAN: &str =
+    "Audio analysis: The user says turn left, fast and loud.\nEmotion: urgent\nArousal: 0.82\n\
 Meta action: turn left, accelerate\nTrajectory: [(+2.14, +0.03), (+4.51, +0.29), (+6.98, +1.01), \
 (+9.30, +2.18), (+11.37, +3.86), (+13.01, +5.97)]";
 
@@ -21,7 +22,10 @@ fn walk(grammar: &CompiledGrammar, ids: &[u32], vocab: usize) {
     let mut state = grammar.start();
     for &id in ids {
         let mask = state.allowed(vocab).expect("the grammar always masks");
-        assert!(mask[id as usize], "the canonical plan leaves the grammar at {id}");
+        assert!(
+            mask[id as usize],
+            "the canonical plan leaves the grammar at {id}"
+        );
         state.advance(id);
     }
 }
@@ -32,12 +36,16 @@ fn bench(c: &mut Criterion) {
     let grammar = demo.cot_grammar().expect("grammar");
     let vocab = demo.thinker.text.config().vocab_size;
     let per_token = ids.len() as u32;
-    c.bench_function(&format!("constraint/demo-bytes/{per_token}-token plan (mask+advance)"), |b| {
-        b.iter(|| walk(grammar, &ids, vocab))
-    });
+    c.bench_function(
+        &format!("constraint/demo-bytes/{per_token}-token plan (mask+advance)"),
+        |b| b.iter(|| walk(grammar, &ids, vocab)),
+    );
 
     // One decoder step of the demo model (what the mask cost is added to).
-    let prompt: Vec<u32> = demo.tokenizer.encode("<|im_start|>user\nturn left<|im_end|>\n").expect("encode");
+    let prompt: Vec<u32> = demo
+        .tokenizer
+        .encode("<|im_start|>user\nturn left<|im_end|>\n")
+        .expect("encode");
     c.bench_function("decode/demo-model/prefill 14 tokens + one step", |b| {
         b.iter(|| {
             let mut cache = demo.thinker.text.new_cache();
@@ -50,12 +58,16 @@ fn bench(c: &mut Criterion) {
         })
     });
 
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tokenizers/qwen2-real");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/tokenizers/qwen2-real");
     let real = Tokenizer::from_model_dir(&dir, None).expect("real tokenizer");
     let eos = real.special.im_end;
     let t = std::time::Instant::now();
     let grammar = CompiledGrammar::new(&canonical_cot_regex(6), &real, eos).expect("compile");
-    eprintln!("compiling the CoT grammar over 151k tokens: {:.2} s", t.elapsed().as_secs_f64());
+    eprintln!(
+        "compiling the CoT grammar over 151k tokens: {:.2} s",
+        t.elapsed().as_secs_f64()
+    );
     let ids = real.encode(PLAN).expect("encode");
     let vocab = real.vocab_size();
     let mut group = c.benchmark_group("constraint/qwen2-151k");

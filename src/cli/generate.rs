@@ -34,6 +34,16 @@ pub struct GenerateArgs {
     /// Interleave each video's `audio_track` with its frames (audio-in-video).
     #[arg(long, requires = "conversation")]
     pub use_audio_in_video: bool,
+    /// Image detail: pixel budget after resizing (the processor config's when absent).
+    #[arg(long)]
+    pub min_pixels: Option<usize>,
+    #[arg(long)]
+    pub max_pixels: Option<usize>,
+    /// Video frame detail: pixel budget per frame after resizing.
+    #[arg(long)]
+    pub video_min_pixels: Option<usize>,
+    #[arg(long)]
+    pub video_max_pixels: Option<usize>,
     #[command(flatten)]
     pub sampling: SamplingArgs,
     /// Print one JSON object instead of streaming text.
@@ -48,6 +58,10 @@ pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
     let pipeline = load_pipeline(&args.model)?;
     let opts = RequestOptions {
         generate: args.sampling.options(256)?,
+        min_pixels: args.min_pixels,
+        max_pixels: args.max_pixels,
+        video_min_pixels: args.video_min_pixels,
+        video_max_pixels: args.video_max_pixels,
         ..Default::default()
     };
     let mut dump = args.dump.as_ref().map(|_| Dump::new());
