@@ -67,6 +67,8 @@ pub struct StreamOutput {
     /// The whole clip's features (identical to `LogMelSpectrogram::features` on the same samples).
     pub features: Features,
     pub stats: StreamStats,
+    /// Indices of the early chunks the final maximum made stale (re-encoded under `Exact`).
+    pub stale_chunks: Vec<usize>,
 }
 
 struct EncodedChunk {
@@ -120,6 +122,12 @@ impl StreamingAudioEncoder {
         self.chunks.len()
     }
 
+    /// Layer outputs of encoded chunk `k` before pooling, `[rows_after_conv, d_model]`: what a caller
+    /// that consumes chunks as they complete projects (`AudioEncoder::project`).
+    pub fn chunk_hidden(&self, k: usize) -> Option<&Tensor> {
+        self.chunks.get(k).map(|c| &c.hidden)
+    }
+
     /// Adds mono samples at the input rate; encodes the chunks they complete. Returns how many.
     pub fn push(&mut self, input: &[f32]) -> Result<usize, StreamError> {
         let limit = self.mel.config().n_samples();
@@ -167,9 +175,11 @@ impl StreamingAudioEncoder {
         };
         let cl = self.encoder.chunk_frames();
         let floor = log_max - 8.0;
+        let mut stale_chunks = Vec::new();
         for k in 0..self.chunks.len() {
             let c = &self.chunks[k];
             if c.log_max < log_max && c.raw_min < floor {
+                stale_chunks.push(k);
                 stats.chunks_stale += 1;
                 stats.max_shortfall = stats.max_shortfall.max(log_max - c.log_max);
                 if self.policy == ClampPolicy::Exact {
@@ -194,6 +204,7 @@ impl StreamingAudioEncoder {
             embeds,
             features,
             stats,
+            stale_chunks,
         })
     }
 

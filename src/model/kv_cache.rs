@@ -97,7 +97,9 @@ fn write(buf: &mut Option<Tensor>, src: &Tensor, start: usize, capacity: usize) 
         let fresh = Tensor::zeros(shape, src.dtype(), src.device())?;
         if let Some(old) = buf.as_ref() {
             if start > 0 {
-                fresh.slice_set(&old.narrow(SEQ_DIM, 0, start)?, SEQ_DIM, 0)?;
+                // A narrow along the sequence axis is strided when there are several heads.
+                let kept = old.narrow(SEQ_DIM, 0, start)?.contiguous()?;
+                fresh.slice_set(&kept, SEQ_DIM, 0)?;
             }
         }
         *buf = Some(fresh);
@@ -138,6 +140,29 @@ mod tests {
         );
         assert_eq!(cache.seq_len(), 3);
         assert_eq!(k.dtype(), DType::F32);
+        Ok(())
+    }
+
+    #[test]
+    fn grows_with_several_heads_when_a_block_overflows() -> Result<()> {
+        // [1, 2 heads, seq, 3], three tokens per append into room for four: the second append
+        // reallocates while the kept part (3 of 4 rows) is a strided view.
+        let dev = Device::Cpu;
+        let mut cache = KvCache::new(1, 4);
+        let mut want = [Vec::new(), Vec::new()];
+        for step in 0..3 {
+            let t = Tensor::arange(0f32, 18., &dev)?
+                .affine(1.0, 100.0 * step as f64)?
+                .reshape((1, 2, 3, 3))?;
+            for (h, w) in want.iter_mut().enumerate() {
+                w.extend((0..9).map(|i| (100 * step + 9 * h + i) as f32));
+            }
+            cache.reserve(3);
+            let (k, _) = cache.append(0, &t, &t)?;
+            cache.commit(3);
+            let got: Vec<f32> = k.flatten_all()?.to_vec1()?;
+            assert_eq!(got, want.concat(), "after {} tokens", 3 * (step + 1));
+        }
         Ok(())
     }
 }

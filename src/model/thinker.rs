@@ -2,6 +2,8 @@
 //! their placeholders (as `Qwen2_5OmniThinkerModel.forward`'s masked_scatter), the decoder runs on the
 //! 3-D positions of `get_rope_index`, and decoding continues at `cache length + rope_delta`.
 
+use std::sync::Arc;
+
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -24,7 +26,8 @@ pub enum ThinkerError {
 
 pub struct Thinker {
     pub text: TextModel,
-    pub audio: AudioEncoder,
+    /// Shared with streaming sessions (`StreamingAudioEncoder` holds it).
+    pub audio: Arc<AudioEncoder>,
     pub vision: VisionEncoder,
     config: ThinkerConfig,
 }
@@ -35,7 +38,10 @@ impl Thinker {
     pub fn new(config: &ThinkerConfig, vb: VarBuilder) -> std::result::Result<Self, ThinkerError> {
         Ok(Self {
             text: TextModel::new(&config.text_config, vb.clone()).map_err(ThinkerError::Text)?,
-            audio: AudioEncoder::new(&config.audio_config, vb.pp("audio_tower"))?,
+            audio: Arc::new(AudioEncoder::new(
+                &config.audio_config,
+                vb.pp("audio_tower"),
+            )?),
             vision: VisionEncoder::new(&config.vision_config, vb.pp("visual"))?,
             config: config.clone(),
         })

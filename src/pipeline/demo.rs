@@ -123,10 +123,6 @@ impl Pipeline {
         let inner = tokenizers::Tokenizer::from_bytes(demo_tokenizer_json().to_string().as_bytes())
             .map_err(|e| invalid(format!("demo tokenizer: {e}")))?;
         let tokenizer = Tokenizer::new(inner, SpecialTokenNames::default(), Some(&config.thinker))?;
-        let dtype = DType::F32;
-        let vb = RandomBackend::var_builder(SEED, dtype, device);
-        let thinker =
-            Thinker::new(&config.thinker, vb).map_err(|e| PipelineError::Weights(e.to_string()))?;
         // A small pixel budget keeps the random demo fast on a laptop CPU.
         let image = ImageProcessor::from_config(
             &json!({"min_pixels": 3136, "max_pixels": 200704}),
@@ -136,17 +132,42 @@ impl Pipeline {
             &json!({"min_pixels": 3136, "max_pixels": 100352}),
             "demo",
         )?;
+        let processors = Processors {
+            mel: LogMelSpectrogram::new(FeatureExtractorConfig::omni()),
+            image,
+            video,
+        };
+        Self::with_random_weights(
+            DEMO_MODEL_NAME,
+            &config,
+            tokenizer,
+            processors,
+            SEED,
+            device,
+        )
+    }
+
+    /// A pipeline on deterministic random weights (f32) of any config, with the given tokenizer and
+    /// processors: the demo model, and mid-size models for benches. Has no checkpoint directory.
+    pub fn with_random_weights(
+        name: &str,
+        config: &ModelConfig,
+        tokenizer: Tokenizer,
+        processors: Processors,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, PipelineError> {
+        let dtype = DType::F32;
+        let vb = RandomBackend::var_builder(seed, dtype, device);
+        let thinker =
+            Thinker::new(&config.thinker, vb).map_err(|e| PipelineError::Weights(e.to_string()))?;
         Ok(Self {
-            name: DEMO_MODEL_NAME.to_string(),
+            name: name.to_string(),
             dir: None,
             eos_token_ids: vec![tokenizer.special.im_end],
             thinker,
             tokenizer,
-            processors: Processors {
-                mel: LogMelSpectrogram::new(FeatureExtractorConfig::omni()),
-                image,
-                video,
-            },
+            processors,
             limits: MediaLimits::default(),
             device: device.clone(),
             dtype,

@@ -7,6 +7,7 @@ pub mod media;
 mod multimodal;
 mod plan;
 pub mod request;
+pub mod session;
 pub mod timings;
 
 use std::ops::ControlFlow;

@@ -16,10 +16,10 @@ use crate::prompt::placeholders::expand;
 use crate::prompt::template;
 
 /// Encoder outputs of one prompt, each in order of appearance.
-struct Embeddings {
-    audio: Option<Tensor>,
-    image: Option<Tensor>,
-    video: Option<Tensor>,
+pub(crate) struct Embeddings {
+    pub audio: Option<Tensor>,
+    pub image: Option<Tensor>,
+    pub video: Option<Tensor>,
 }
 
 impl Pipeline {
@@ -101,7 +101,7 @@ impl Pipeline {
         )
     }
 
-    fn encode(
+    pub(crate) fn encode(
         &self,
         media: &PreparedMedia,
         timings: &mut Timings,
@@ -162,7 +162,7 @@ impl Pipeline {
     }
 
     /// Token embeddings with the placeholder rows replaced, in order, by the encoders' rows.
-    fn fuse(&self, ids: &[u32], e: &Embeddings) -> Result<Tensor, PipelineError> {
+    pub(crate) fn fuse(&self, ids: &[u32], e: &Embeddings) -> Result<Tensor, PipelineError> {
         let text = self.thinker.text.embed(ids)?.squeeze(0)?;
         let special = &self.tokenizer.special;
         let source = |id: u32| -> Option<(usize, &'static str)> {

@@ -10,6 +10,7 @@ use super::media::decode_audio;
 use super::request::{AudioInput, Conversation, MediaInput, PlanRequest};
 use super::{GenerateOutput, Pipeline, PipelineError};
 use crate::audio::arousal::{acoustic_arousal, ArousalRanges};
+use crate::audio::wav::AudioClip;
 use crate::dump::Dump;
 use crate::plan::{Plan, PlanParser};
 use crate::prompt::conversation::{Message, Part, PartKind};
@@ -54,15 +55,26 @@ impl Pipeline {
             .transpose()?;
         let conversation = self.plan_conversation(req, audio.as_ref().map(|(_, c)| c.clone()))?;
         let generation = self.run(&conversation, &req.options, dump, on_text)?;
+        let audio = audio.as_ref().map(|(input, clip)| (clip, origin(input)));
+        self.finish_plan(generation, audio.as_ref().map(|(c, o)| (*c, o.as_str())))
+    }
+
+    /// The plan parsed from a generation, with the acoustic arousal of the command's samples (at
+    /// their own rate; `origin` names them in the warning when the arousal cannot be computed).
+    pub(crate) fn finish_plan(
+        &self,
+        generation: GenerateOutput,
+        audio: Option<(&AudioClip, &str)>,
+    ) -> Result<PlanOutput, PipelineError> {
         let parser = PlanParser::new(self.plan_frame, WAYPOINT_SPACING_S)
             .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
         let mut plan = parser.parse(&generation.text);
-        if let Some((input, clip)) = audio {
+        if let Some((clip, origin)) = audio {
             match acoustic_arousal(
                 &clip.samples,
                 clip.sample_rate_hz,
                 &ArousalRanges::default(),
-                &origin(input),
+                origin,
             ) {
                 Ok(report) => plan.acoustic_arousal = Some(report),
                 Err(e) => plan
@@ -75,10 +87,10 @@ impl Pipeline {
 
     /// The conversation of a driving request: system prompt, then the user turn's parts in the
     /// requested order (image or video, audio, text by default).
-    fn plan_conversation(
+    pub(crate) fn plan_conversation(
         &self,
         req: &PlanRequest,
-        audio: Option<crate::audio::wav::AudioClip>,
+        audio: Option<AudioClip>,
     ) -> Result<Conversation, PipelineError> {
         let visual = match (&req.image, req.frames.is_empty()) {
             (Some(_), false) => {
