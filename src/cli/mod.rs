@@ -12,6 +12,7 @@ pub mod modulate;
 pub mod plan;
 pub mod plot;
 pub mod serve;
+pub mod serve_ws;
 
 use clap::{Parser, Subcommand};
 

@@ -59,6 +59,8 @@ pub struct ServeArgs {
     /// Log lines as JSON objects instead of text.
     #[arg(long)]
     pub log_json: bool,
+    #[command(flatten)]
+    pub ws: super::serve_ws::WsArgs,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -87,6 +89,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             args.drain_timeout_s,
         )?),
         served_model_name: args.served_model_name.clone(),
+        ws: args.ws.limits()?,
     };
     let device = args.model.device()?;
     let load_options = args.model.load_options()?;

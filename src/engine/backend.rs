@@ -4,6 +4,7 @@
 use std::ops::ControlFlow;
 
 use super::task::{Completion, Task};
+use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::PipelineError;
 
 pub trait Backend: Send + 'static {
@@ -17,4 +18,16 @@ pub trait Backend: Send + 'static {
         task: &Task,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<Completion, PipelineError>;
+
+    /// Runs one step of a streaming session; only a command's end generates (through `on_text`).
+    fn session(
+        &mut self,
+        job: &SessionJob,
+        on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<StepReport, PipelineError> {
+        let _ = (job, on_text);
+        Err(PipelineError::InvalidRequest(
+            "this model backend has no streaming sessions".into(),
+        ))
+    }
 }

@@ -5,6 +5,7 @@ use std::ops::ControlFlow;
 use super::backend::Backend;
 use super::task::{Completion, Task};
 use crate::pipeline::request::{Conversation, MediaInput, PlanRequest};
+use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::{Pipeline, PipelineError};
 use crate::plan::PlanParser;
 use crate::prompt::conversation::{Message, Part};
@@ -43,10 +44,24 @@ impl Backend for PipelineBackend {
                 built = plan_conversation(req);
                 (&built, &req.options)
             }
+            Task::Session(job) => {
+                return Err(PipelineError::InvalidRequest(format!(
+                    "session step {} sent as a request",
+                    job.step.name()
+                )))
+            }
         };
         let generation = self.pipeline.run(conversation, options, None, on_text)?;
         let plan = self.parser.parse(&generation.text);
         Ok(Completion { generation, plan })
+    }
+
+    fn session(
+        &mut self,
+        job: &SessionJob,
+        on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<StepReport, PipelineError> {
+        job.run(&self.pipeline, on_text)
     }
 }
 

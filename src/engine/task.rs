@@ -8,6 +8,7 @@ use tokio::sync::mpsc;
 use super::cancel::{CancelReason, CancelToken};
 use super::error::EngineError;
 use crate::pipeline::request::{Conversation, PlanRequest, RequestOptions};
+use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::GenerateOutput;
 use crate::plan::Plan;
 
@@ -21,6 +22,8 @@ pub enum Task {
     },
     /// A driving request: camera, spoken command, optional text.
     Plan(Box<PlanRequest>),
+    /// One step of a streaming driving session (the WebSocket route); ends in `StepDone`.
+    Session(SessionJob),
 }
 
 /// A finished generation and the plan parsed from its text.
@@ -38,6 +41,8 @@ pub enum Event {
     /// A text delta.
     Token(String),
     Done(Result<Completion, EngineError>),
+    /// The end of a [`Task::Session`] step (instead of `Done`).
+    StepDone(Result<StepReport, EngineError>),
 }
 
 /// A task as submitted.
@@ -103,7 +108,7 @@ impl JobHandle {
         }
     }
 
-    /// The next event; `None` after `Done`.
+    /// The next event; `None` after `Done` (or `StepDone`).
     pub async fn next(&mut self) -> Option<Event> {
         if self.finished {
             return None;
@@ -113,7 +118,7 @@ impl JobHandle {
             // The worker dropped the job without a `Done`: only possible if the worker thread died.
             None => Event::Done(Err(EngineError::WorkerGone)),
         };
-        if matches!(event, Event::Done(_)) {
+        if matches!(event, Event::Done(_) | Event::StepDone(_)) {
             self.finished = true;
         }
         Some(event)

@@ -128,7 +128,7 @@ async fn streams_tokens_then_the_completion() {
             Some(Event::Token(t)) => deltas.push(t),
             Some(Event::Started) => {}
             Some(Event::Done(result)) => break result.expect("completes"),
-            None => panic!("stream ended without Done"),
+            Some(Event::StepDone(_)) | None => panic!("stream ended without Done"),
         }
     };
     assert_eq!(deltas, ["t0 ", "t1 ", "t2 "]);

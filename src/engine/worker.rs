@@ -12,9 +12,11 @@ use super::backend::Backend;
 use super::cancel::CancelReason;
 use super::error::EngineError;
 use super::metrics::Outcome;
-use super::task::{Completion, Event, Job};
+use super::task::{Completion, Event, Job, Task};
 use super::{EngineState, Shared};
 use crate::generate::FinishReason;
+use crate::pipeline::session::StepReport;
+use crate::pipeline::GenerateOutput;
 
 /// Loads the model, then serves jobs until the queue is closed and drained.
 pub(crate) fn run<B: Backend>(shared: Arc<Shared>, load: impl FnOnce() -> Result<B, String>) {
@@ -65,24 +67,27 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
         }
         ControlFlow::Continue(())
     };
-    let result = catch_unwind(AssertUnwindSafe(|| backend.run(&job.task, &mut on_text)));
+    let result = catch_unwind(AssertUnwindSafe(|| match &job.task {
+        Task::Session(step) => backend.session(step, &mut on_text).map(Output::Step),
+        task => backend.run(task, &mut on_text).map(Output::Completion),
+    }));
     metrics.in_flight.decrement(1.0);
     shared.set_running(None);
     let result = match result {
-        Ok(Ok(completion)) => {
-            metrics
-                .generated_tokens
-                .increment(completion.generation.usage.completion_tokens as u64);
-            match (
-                completion.generation.finish_reason,
-                job.stop_reason(Instant::now()),
-            ) {
-                (FinishReason::Cancelled, reason) => {
-                    Err(cancelled(reason.unwrap_or(CancelReason::Requested)))
+        Ok(Ok(output)) => match output.generation() {
+            Some(generation) => {
+                metrics
+                    .generated_tokens
+                    .increment(generation.usage.completion_tokens as u64);
+                match (generation.finish_reason, job.stop_reason(Instant::now())) {
+                    (FinishReason::Cancelled, reason) => {
+                        Err(cancelled(reason.unwrap_or(CancelReason::Requested)))
+                    }
+                    _ => Ok(output),
                 }
-                _ => Ok(completion),
             }
-        }
+            None => Ok(output),
+        },
         Ok(Err(e)) => Err(EngineError::Backend(e)),
         Err(payload) => {
             let message = panic_message(&*payload);
@@ -100,8 +105,24 @@ fn cancelled(reason: CancelReason) -> EngineError {
     }
 }
 
+/// What a job produced: a request's completion, or a session step's report.
+enum Output {
+    Completion(Completion),
+    Step(StepReport),
+}
+
+impl Output {
+    fn generation(&self) -> Option<&GenerateOutput> {
+        match self {
+            Output::Completion(c) => Some(&c.generation),
+            Output::Step(StepReport::Planned(plan)) => Some(&plan.output.generation),
+            Output::Step(_) => None,
+        }
+    }
+}
+
 /// Records the outcome and sends the final event.
-fn finish(shared: &Shared, job: &Job, result: Result<Completion, EngineError>, started: Instant) {
+fn finish(shared: &Shared, job: &Job, result: Result<Output, EngineError>, started: Instant) {
     let metrics = &shared.metrics;
     let outcome = match &result {
         Ok(_) => Outcome::Ok,
@@ -124,15 +145,23 @@ fn finish(shared: &Shared, job: &Job, result: Result<Completion, EngineError>, s
         .record((now - job.submitted_at).as_secs_f64());
     shared.record_service_time(now - started);
     match &result {
-        Ok(c) => tracing::info!(
-            tokens = c.generation.usage.completion_tokens,
+        Ok(output) => tracing::info!(
+            tokens = output
+                .generation()
+                .map_or(0, |g| g.usage.completion_tokens),
             ms = (now - started).as_secs_f64() * 1e3,
             "done"
         ),
         Err(e) => tracing::info!(error = %e, "failed"),
     }
+    let event = match (result, &job.task) {
+        (Ok(Output::Completion(c)), _) => Event::Done(Ok(c)),
+        (Ok(Output::Step(report)), _) => Event::StepDone(Ok(report)),
+        (Err(e), Task::Session(_)) => Event::StepDone(Err(e)),
+        (Err(e), _) => Event::Done(Err(e)),
+    };
     // The caller may be gone already; nothing to do then.
-    let _ = job.events.send(Event::Done(result));
+    let _ = job.events.send(event);
 }
 
 fn panic_message(payload: &(dyn Any + Send)) -> String {

@@ -18,6 +18,7 @@ mod request_id;
 pub mod shutdown;
 mod sse;
 pub mod validation;
+pub mod ws;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -44,6 +45,8 @@ pub struct ServerConfig {
     pub drain_timeout: Duration,
     /// The model id clients see; the checkpoint directory's name when `None`.
     pub served_model_name: Option<String>,
+    /// WebSocket sessions (`/v1/stream`).
+    pub ws: ws::WsLimits,
 }
 
 impl Default for ServerConfig {
@@ -53,6 +56,7 @@ impl Default for ServerConfig {
             engine: EngineConfig::default(),
             drain_timeout: Duration::from_secs(30),
             served_model_name: None,
+            ws: ws::WsLimits::default(),
         }
     }
 }
@@ -63,6 +67,7 @@ pub struct AppState {
     pub engine: Engine,
     pub limits: Arc<Limits>,
     pub metrics: Metrics,
+    pub ws: ws::WsState,
     served_model_name: Option<Arc<str>>,
     started_unix: u64,
 }
@@ -97,6 +102,7 @@ impl Server {
                 engine,
                 limits: Arc::new(config.limits),
                 metrics,
+                ws: ws::WsState::new(config.ws),
                 served_model_name: config.served_model_name.map(Arc::from),
                 started_unix: unix_now(),
             },
@@ -177,6 +183,7 @@ pub fn router(state: AppState) -> Router {
     let api = Router::new()
         .route("/v1/plan", post(plan_api::handle))
         .route("/v1/chat/completions", post(chat_api::handle))
+        .route("/v1/stream", get(ws::handle))
         .route("/v1/models", get(meta_api::models))
         .route("/health", get(meta_api::health))
         .route("/ready", get(meta_api::ready))

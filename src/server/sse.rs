@@ -39,7 +39,8 @@ pub fn respond<W: EventWriter>(
                         pending.extend(writer.done(result));
                         job = None;
                     }
-                    None => job = None,
+                    // Session steps never come through this route.
+                    Some(JobEvent::StepDone(_)) | None => job = None,
                 }
             }
         },

@@ -1,0 +1,180 @@
+//! The session's model steps in order, at most one on the engine at a time: the session state
+//! travels with each step, so the next may only start when the last is done. Audio that arrives while
+//! a step runs is merged into one step, and a newer frame's prefix replaces a waiting one.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use crate::engine::{Engine, EngineError, Event, JobHandle, Submission, Task};
+use crate::pipeline::session::{DrivingSession, SessionJob, SessionStep, StepReport};
+
+/// How long a step refused by a full queue waits before it is offered again.
+const RETRY_AFTER_FULL: Duration = Duration::from_millis(50);
+
+/// A step with what it belongs to.
+#[derive(Debug, Clone)]
+pub struct Step {
+    pub step: SessionStep,
+    /// The command it serves (`None`: a frame's prefix while no command is open).
+    pub command: Option<String>,
+    pub deadline: Option<Instant>,
+}
+
+/// What [`Steps::next`] reports.
+#[derive(Debug)]
+pub enum StepEvent {
+    Token {
+        command: Option<String>,
+        text: String,
+    },
+    Done {
+        step: Step,
+        result: Result<StepReport, EngineError>,
+    },
+}
+
+struct InFlight {
+    handle: JobHandle,
+    step: Step,
+}
+
+pub struct Steps {
+    session: Arc<Mutex<DrivingSession>>,
+    engine: Engine,
+    session_id: String,
+    waiting: VecDeque<Step>,
+    in_flight: Option<InFlight>,
+    retry_at: Option<Instant>,
+    submitted: u64,
+}
+
+impl Steps {
+    pub fn new(session: DrivingSession, engine: Engine, session_id: String) -> Self {
+        Self {
+            session: Arc::new(Mutex::new(session)),
+            engine,
+            session_id,
+            waiting: VecDeque::new(),
+            in_flight: None,
+            retry_at: None,
+            submitted: 0,
+        }
+    }
+
+    /// Queues a step, merging audio into a waiting audio step of the same command and letting a
+    /// frame's prefix replace a waiting one.
+    pub fn push(&mut self, step: Step) {
+        if let Some(last) = self.waiting.back_mut() {
+            match (&mut last.step, &step.step) {
+                (SessionStep::Audio(samples), SessionStep::Audio(more))
+                    if last.command == step.command =>
+                {
+                    samples.extend_from_slice(more);
+                    return;
+                }
+                (SessionStep::Prefix(_), SessionStep::Prefix(_))
+                    if last.command.is_none() && step.command.is_none() =>
+                {
+                    *last = step;
+                    return;
+                }
+                _ => {}
+            }
+        }
+        self.waiting.push_back(step);
+    }
+
+    /// Forgets the waiting steps of `command` and cancels its running one.
+    pub fn drop_command(&mut self, command: &str) {
+        self.waiting
+            .retain(|s| s.command.as_deref() != Some(command));
+        if let Some(f) = &self.in_flight {
+            if f.step.command.as_deref() == Some(command) {
+                f.handle.cancel();
+            }
+        }
+    }
+
+    /// Whether any step is queued or running.
+    pub fn is_busy(&self) -> bool {
+        self.in_flight.is_some() || !self.waiting.is_empty()
+    }
+
+    /// When a step refused by a full queue is offered again.
+    pub fn retry_at(&self) -> Option<Instant> {
+        self.retry_at
+    }
+
+    /// Offers the next step to the engine unless one is running. A step the engine refuses for good
+    /// (loading, shutting down) comes back as a failed `Done`.
+    pub fn pump(&mut self) -> Option<StepEvent> {
+        if self.in_flight.is_some() {
+            return None;
+        }
+        if self.retry_at.is_some_and(|t| Instant::now() < t) {
+            return None;
+        }
+        self.retry_at = None;
+        let step = self.waiting.pop_front()?;
+        self.submitted += 1;
+        let submission = Submission {
+            id: format!("{}-{}-{}", self.session_id, self.submitted, step.step.name()),
+            task: Task::Session(SessionJob::new(self.session.clone(), step.step.clone())),
+            deadline: step.deadline,
+        };
+        match self.engine.submit(submission) {
+            Ok(handle) => {
+                self.in_flight = Some(InFlight { handle, step });
+                None
+            }
+            Err(EngineError::QueueFull { .. }) => {
+                self.waiting.push_front(step);
+                self.retry_at = Some(Instant::now() + RETRY_AFTER_FULL);
+                None
+            }
+            Err(e) => Some(StepEvent::Done {
+                step,
+                result: Err(e),
+            }),
+        }
+    }
+
+    /// The running step's next event; waits forever while none runs (for `select!`).
+    pub async fn next(&mut self) -> StepEvent {
+        loop {
+            let Some(f) = self.in_flight.as_mut() else {
+                return std::future::pending().await;
+            };
+            let event = f.handle.next().await;
+            match event {
+                Some(Event::Started) => continue,
+                Some(Event::Token(text)) => {
+                    return StepEvent::Token {
+                        command: f.step.command.clone(),
+                        text,
+                    }
+                }
+                Some(Event::StepDone(result)) => {
+                    let step = self.take_in_flight();
+                    return StepEvent::Done { step, result };
+                }
+                // A session step always ends in `StepDone`; anything else means the worker is gone.
+                Some(Event::Done(_)) | None => {
+                    let step = self.take_in_flight();
+                    return StepEvent::Done {
+                        step,
+                        result: Err(EngineError::WorkerGone),
+                    };
+                }
+            }
+        }
+    }
+
+    fn take_in_flight(&mut self) -> Step {
+        self.in_flight
+            .take()
+            .map(|f| f.step)
+            .expect("a step is in flight while its events arrive")
+    }
+}
