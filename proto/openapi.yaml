@@ -326,10 +326,11 @@ components:
         y: { type: number, description: Metres. }
     FeatureRange:
       type: object
-      required: [min, max]
+      description: The range a feature is normalised over (its value at `lo` maps to 0, at `hi` to 1).
+      required: [lo, hi]
       properties:
-        min: { type: number }
-        max: { type: number }
+        lo: { type: number }
+        hi: { type: number }
     ArousalReport:
       type: object
       description: The paper's acoustic arousal of the input audio and its features.

@@ -4,11 +4,9 @@ use std::ops::ControlFlow;
 
 use super::backend::Backend;
 use super::task::{Completion, Task};
-use crate::pipeline::request::{Conversation, MediaInput, PlanRequest};
 use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::{Pipeline, PipelineError};
 use crate::plan::PlanParser;
-use crate::prompt::conversation::{Message, Part};
 
 pub struct PipelineBackend {
     pipeline: Pipeline,
@@ -16,7 +14,9 @@ pub struct PipelineBackend {
 }
 
 impl PipelineBackend {
-    pub fn new(pipeline: Pipeline, parser: PlanParser) -> Self {
+    pub fn new(mut pipeline: Pipeline, parser: PlanParser) -> Self {
+        // Plans from `Pipeline::plan` (plan requests, sessions) read trajectories in the same frame.
+        pipeline.plan_frame = parser.frame();
         Self { pipeline, parser }
     }
 }
@@ -31,18 +31,19 @@ impl Backend for PipelineBackend {
         task: &Task,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<Completion, PipelineError> {
-        // TODO(lead): `Task::Plan` becomes `self.pipeline.plan(req, on_text)` (driving prompt,
-        // acoustic arousal) once `Pipeline::plan` is on main; until then the request's own parts run
-        // through `Pipeline::run` and the text is parsed here.
-        let built;
         let (conversation, options) = match task {
             Task::Chat {
                 conversation,
                 options,
             } => (conversation, options),
+            // The driving prompt, plan parsing and acoustic arousal of `Pipeline::plan`, which
+            // streamed sessions (`pipeline::session`) share.
             Task::Plan(req) => {
-                built = plan_conversation(req);
-                (&built, &req.options)
+                let out = self.pipeline.plan(req, on_text)?;
+                return Ok(Completion {
+                    generation: out.generation,
+                    plan: out.plan,
+                });
             }
             Task::Session(job) => {
                 return Err(PipelineError::InvalidRequest(format!(
@@ -64,42 +65,3 @@ impl Backend for PipelineBackend {
         job.run(&self.pipeline, on_text)
     }
 }
-
-/// Default frame rate of `frame` parts, as Qwen2.5-Omni's video processor samples (2 fps).
-const DEFAULT_FPS: f64 = 2.0;
-
-/// A plan request as a conversation: optional system prompt, then the user turn with the camera
-/// (image or frames), the spoken command and the text, in that order.
-fn plan_conversation(req: &PlanRequest) -> Conversation {
-    let mut conversation = Vec::new();
-    if let Some(system) = &req.system {
-        conversation.push(Message::text("system", system.clone()));
-    }
-    let mut parts = Vec::new();
-    if let Some(image) = &req.image {
-        parts.push(Part::Image(MediaInput::Image(image.clone())));
-    }
-    if !req.frames.is_empty() {
-        parts.push(Part::Video(MediaInput::Video {
-            frames: req.frames.clone(),
-            fps: req.fps.unwrap_or(DEFAULT_FPS),
-            audio_track: None,
-        }));
-    }
-    if let Some(audio) = &req.audio {
-        parts.push(Part::Audio(MediaInput::Audio(audio.clone())));
-    }
-    let prompt = req
-        .prompt
-        .clone()
-        .unwrap_or_else(|| DEFAULT_PLAN_PROMPT.to_string());
-    parts.push(Part::Text(prompt));
-    conversation.push(Message {
-        role: "user".into(),
-        parts,
-    });
-    conversation
-}
-
-const DEFAULT_PLAN_PROMPT: &str = "Analyse the spoken command and how it sounds, infer the user's emotion, \
-then plan the ego vehicle's trajectory for the next 3 seconds.";

@@ -382,5 +382,6 @@ fn describe(task: &Task) -> (String, Option<String>) {
             );
             (summary, last_text)
         }
+        Task::Session(job) => (format!("session step {}", job.step.name()), None),
     }
 }
