@@ -237,9 +237,9 @@ async fn camera_and_voice_on_the_tiny_model() {
     let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{body}");
 
-    // The same media through the OpenAI route.
+    // The same media through the OpenAI route, with /v1/plan's default driving system prompt.
     let chat = json!({
-        "messages": [{"role": "user", "content": [
+        "messages": [{"role": "system", "content": echovla::pipeline::DRIVING_SYSTEM_PROMPT.trim_end()}, {"role": "user", "content": [
             {"type": "image_url", "image_url": {"url": format!("data:image/jpeg;base64,{}", B64.encode(&jpeg))}},
             {"type": "input_audio", "input_audio": {"data": B64.encode(&wav), "format": "wav"}},
             {"type": "text", "text": "go"}
