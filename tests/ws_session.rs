@@ -168,7 +168,8 @@ async fn only_the_log_mel_clamp_separates_a_running_clamp_session_from_the_one_s
         eprintln!("{policy:?} {id}: {stats}; same text as one-shot: {}", plan["text"] == want["text"]);
         let stale = stats["chunks_stale"].as_u64().unwrap_or(0);
         match policy {
-            // Stale chunks are re-encoded and re-prefilled: always the one-shot result.
+            // Stale chunks are re-encoded and re-prefilled (while the audio arrives, or at the end):
+            // always the one-shot result.
             ClampPolicy::Exact => {
                 same_result(plan, want);
                 assert_eq!(stats["chunks_reencoded"], stats["chunks_stale"]);
@@ -183,12 +184,13 @@ async fn only_the_log_mel_clamp_separates_a_running_clamp_session_from_the_one_s
             }
         }
     }
-    let stale = |policy: ClampPolicy, id: &str| {
+    let stat = |policy: ClampPolicy, id: &str, field: &str| {
         results
             .iter()
             .find(|r| r.0 == policy && r.1 == id)
-            .map(|r| r.2["session"]["chunks_stale"].as_u64().unwrap_or(0))
+            .map(|r| r.2["session"][field].as_u64().unwrap_or(0))
     };
-    assert!(stale(ClampPolicy::Exact, "long") > Some(0), "the 60 s clip has stale chunks");
-    assert_eq!(stale(ClampPolicy::Running, "speech"), Some(0), "the 5 s clip has none");
+    assert!(stat(ClampPolicy::Running, "long", "chunks_stale") > Some(0), "the 60 s clip has stale chunks");
+    assert!(stat(ClampPolicy::Exact, "long", "chunks_refreshed") > Some(0), "re-encoded as the maximum rose");
+    assert_eq!(stat(ClampPolicy::Running, "speech", "chunks_stale"), Some(0), "the 5 s clip has none");
 }

@@ -156,6 +156,24 @@ impl StreamingAudioEncoder {
         Ok(self.chunks.len() - before)
     }
 
+    /// Re-encodes the early chunks that the running maximum has made stale so far (what `finish`
+    /// does under [`ClampPolicy::Exact`] with the final maximum) and returns their indices, so that
+    /// a caller can redo the work that depends on them while the audio still arrives. A chunk
+    /// refreshed now is stale at `finish` only if the maximum rises again.
+    pub fn refresh_stale(&mut self) -> Result<Vec<usize>, StreamError> {
+        let (log_max, floor) = (self.running_max, self.running_max - 8.0);
+        let cl = self.encoder.chunk_frames();
+        let mut refreshed = Vec::new();
+        for k in 0..self.chunks.len() {
+            let c = &self.chunks[k];
+            if c.log_max < log_max && c.raw_min < floor {
+                self.chunks[k] = self.encode(k * cl..(k + 1) * cl, log_max)?;
+                refreshed.push(k);
+            }
+        }
+        Ok(refreshed)
+    }
+
     /// Ends the clip: flushes the resampler, encodes the rest, pools and projects.
     pub fn finish(mut self) -> Result<StreamOutput, StreamError> {
         let mut tail = Vec::new();

@@ -38,7 +38,7 @@ use super::request::{AudioInput, Conversation, EncodedMedia, MediaInput, PlanReq
 use super::{Pipeline, PipelineError, PlanOutput, Prefilled, Timings};
 use crate::audio::mel::LogMelSpectrogram;
 use crate::audio::wav::AudioClip;
-use crate::model::audio_encoder::{output_len, rows_after_conv};
+use crate::model::audio_encoder::output_len;
 use crate::model::audio_stream::StreamError;
 use crate::model::kv_cache::KvCache;
 use crate::model::rope::{rope_index, RopeInputs};
@@ -46,7 +46,7 @@ use crate::model::text::Positions3;
 use crate::prompt::conversation::Part;
 use crate::prompt::placeholders::{expand, PlaceholderCounts};
 use crate::prompt::template;
-use rows::AudioRows;
+use rows::{first_row_of_chunk, AudioRows};
 
 /// A camera frame of the session; frames compare by sequence number (the session numbers them).
 #[derive(Debug, Clone)]
@@ -98,6 +98,10 @@ pub struct SessionStats {
     pub chunks_early: usize,
     pub chunks_stale: usize,
     pub chunks_reencoded: usize,
+    /// Under `Exact`: chunks re-encoded while the audio arrived because the running maximum rose
+    /// (counted once per re-encoding), and the rows prefilled again for them.
+    pub chunks_refreshed: usize,
+    pub rows_refreshed: usize,
     /// Tokens prefilled after `command_end` (tail audio, redone rows, closing text).
     pub tokens_after_end: usize,
     /// Whether ids and positions of the cached part equalled the full prompt's (`rope_index`).
@@ -144,6 +148,9 @@ struct Command {
     samples: Vec<f32>,
     /// Audio rows in the cache after the prefix.
     rows_cached: usize,
+    /// Chunks re-encoded, and rows prefilled again, while the audio arrived (`Exact`).
+    chunks_refreshed: usize,
+    rows_refreshed: usize,
 }
 
 /// One session's model state: the cached prefix and the command being spoken. Lives on the engine's
@@ -252,6 +259,8 @@ impl DrivingSession {
             rows,
             samples: Vec::new(),
             rows_cached: 0,
+            chunks_refreshed: 0,
+            rows_refreshed: 0,
         });
         Ok(report)
     }
@@ -273,13 +282,20 @@ impl DrivingSession {
             )));
         }
         command.samples.extend_from_slice(samples);
-        if let Some(rows) = command.rows.push(samples).map_err(stream_error)? {
-            let n = rows.dim(0)?;
-            let start = prefix.audio_start + command.rows_cached as i64;
-            let embeds = rows.to_dtype(p.thinker.text.dtype())?.unsqueeze(0)?;
+        let new = command
+            .rows
+            .push(samples, command.rows_cached)
+            .map_err(stream_error)?;
+        if let Some(new) = new {
+            command.chunks_refreshed += new.refreshed;
+            command.rows_refreshed += command.rows_cached - new.from;
+            let n = new.rows.dim(0)?;
+            cache.truncate(prefix.ids.len() + new.from);
+            let start = prefix.audio_start + new.from as i64;
+            let embeds = new.rows.to_dtype(p.thinker.text.dtype())?.unsqueeze(0)?;
             p.thinker
                 .prefill(&embeds, &Positions3::text(start, n), cache)?;
-            command.rows_cached += n;
+            command.rows_cached = new.from + n;
         }
         Ok(command.rows_cached)
     }
@@ -325,23 +341,24 @@ impl DrivingSession {
             rows,
             samples,
             rows_cached,
+            chunks_refreshed,
+            rows_refreshed,
         } = command;
         if samples.is_empty() {
             return Err(PipelineError::InvalidRequest(
                 "the command has no audio".into(),
             ));
         }
+        // Rows from the first re-encoded chunk on changed (and, the decoder being causal, so did the
+        // keys and values of everything after them).
         let t = Instant::now();
         let out = rows.finish().map_err(stream_error)?;
         timings.audio_encoder_ms = ms(t);
         let n_rows = out.embeds.dim(0)?;
-        // Rows from the first re-encoded chunk on changed (and, the decoder being causal, so did the
-        // keys and values of everything after them).
         let mut keep_rows = rows_cached.min(n_rows);
         if self.config.clamp_policy == ClampPolicy::Exact {
             if let Some(&k) = out.stale_chunks.first() {
-                let rows_per_chunk = rows_after_conv(p.thinker.audio.chunk_frames());
-                keep_rows = keep_rows.min(k * rows_per_chunk / 2);
+                keep_rows = keep_rows.min(first_row_of_chunk(&p.thinker.audio, k));
             }
         }
         let t = Instant::now();
@@ -401,6 +418,8 @@ impl DrivingSession {
             chunks_early: out.stats.chunks_early,
             chunks_stale: out.stats.chunks_stale,
             chunks_reencoded: out.stats.chunks_reencoded,
+            chunks_refreshed,
+            rows_refreshed,
             tokens_after_end: ids.len() - keep,
             positions_checked: checked,
         };

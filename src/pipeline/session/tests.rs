@@ -241,18 +241,68 @@ fn the_whole_clip_clamp_explains_the_running_policy_difference() {
         "60 s clip: exact {:?}, logits rel L2 {exact_gap:.2e}; running {:?}, logits rel L2 {running_gap:.2e}",
         got.session, kept.session
     );
-    // Exact: stale chunks re-encoded, the cache truncated to the first of them and re-prefilled.
-    assert!(got.session.chunks_stale > 0, "the clip has stale chunks");
-    assert_eq!(got.session.chunks_reencoded, got.session.chunks_stale);
-    assert!(got.session.rows_redone > 0);
-    assert_same_result(&got, &want);
-    assert!(exact_gap < 1e-5, "exact: rel L2 {exact_gap}");
-    // Running: the same stale chunks kept; the only change from Exact is the clamp of those chunks,
-    // and it moves the logits far beyond the float noise of the exact path.
-    assert_eq!(kept.session.chunks_stale, got.session.chunks_stale);
+    // Running keeps the chunks encoded under the running maximum: they are stale at the end.
+    assert!(kept.session.chunks_stale > 0, "the clip has stale chunks");
     assert_eq!(kept.session.chunks_reencoded, 0);
     assert_eq!(kept.session.rows_redone, 0);
+    // Exact re-encodes them when the maximum rises, while the audio still arrives, and re-prefills
+    // from the first of them: the one-shot result, with nothing left for the end.
+    assert!(got.session.chunks_refreshed > 0);
+    assert!(got.session.rows_refreshed > 0);
+    assert_eq!(got.session.chunks_reencoded, got.session.chunks_stale);
+    assert_same_result(&got, &want);
+    assert!(exact_gap < 1e-5, "exact: rel L2 {exact_gap}");
+    // The only change between the two runs is the clamp of those chunks, and it moves the logits
+    // far beyond the float noise of the exact path.
     assert!(running_gap > 10.0 * exact_gap.max(1e-7), "running: rel L2 {running_gap}");
+}
+
+/// A 16-bit mono WAV of `samples`.
+fn wav(samples: &[f32], rate: u32) -> EncodedMedia {
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate: rate,
+        bits_per_sample: 16,
+        sample_format: hound::SampleFormat::Int,
+    };
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    {
+        let mut w = hound::WavWriter::new(&mut bytes, spec).expect("writer");
+        for s in samples {
+            w.write_sample((s * 32767.0) as i16).expect("write");
+        }
+        w.finalize().expect("finalize");
+    }
+    EncodedMedia {
+        bytes: bytes.into_inner(),
+        origin: "generated.wav".into(),
+    }
+}
+
+#[test]
+fn a_maximum_that_rises_in_the_last_frames_is_redone_at_the_end() {
+    let p = tiny();
+    // Quiet speech, then a loud burst in the last 5 ms: the frames that see it are only computed
+    // at the end (they need the samples past the clip), so every early chunk goes stale there.
+    let quiet = Case::new("cases/audio_mid/audio.wav").clip();
+    let mut samples: Vec<f32> = quiet.samples.iter().map(|s| s * 0.05).collect();
+    let n = samples.len();
+    for (i, s) in samples[n - 80..].iter_mut().enumerate() {
+        *s = 0.9 * (i as f32 * 0.7).sin();
+    }
+    let case = Case {
+        audio: wav(&samples, quiet.sample_rate_hz),
+        ..Case::new("cases/audio_mid/audio.wav")
+    };
+    let (want, want_logits) = case.one_shot(&p);
+    let mut session = DrivingSession::new(SessionConfig::default());
+    let (got, _) = case.streamed(&p, &mut session, 1, 0.1);
+    eprintln!("late maximum: {:?}", got.session);
+    assert!(got.session.chunks_stale > 0, "stale at the end");
+    assert_eq!(got.session.chunks_reencoded, got.session.chunks_stale);
+    assert!(got.session.rows_redone > 0, "the cache was truncated to the first stale chunk");
+    assert_same_result(&got, &want);
+    assert!(logits_gap(&session.first_logits, &want_logits) < 1e-5);
 }
 
 #[test]
