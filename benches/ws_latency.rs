@@ -58,24 +58,37 @@ fn load_mid() -> Result<PipelineBackend, String> {
     let config = ModelConfig::from_json_str(&mid_config().to_string(), "mid-size bench config")
         .map_err(|e| e.to_string())?;
     let dir = root().join("tests/fixtures/tokenizers/qwen2-real");
-    let tokenizer = Tokenizer::from_model_dir(&dir, Some(&config.thinker)).map_err(|e| e.to_string())?;
+    let tokenizer =
+        Tokenizer::from_model_dir(&dir, Some(&config.thinker)).map_err(|e| e.to_string())?;
     let processors = Processors {
         mel: LogMelSpectrogram::new(FeatureExtractorConfig::omni()),
         image: ImageProcessor::from_config(&json!({}), "bench").map_err(|e| e.to_string())?,
         video: VideoProcessor::from_config(&json!({}), "bench").map_err(|e| e.to_string())?,
     };
-    let pipeline = Pipeline::with_random_weights("mid-random", &config, tokenizer, processors, 7, &Device::Cpu)
-        .map_err(|e| e.to_string())?;
+    let pipeline = Pipeline::with_random_weights(
+        "mid-random",
+        &config,
+        tokenizer,
+        processors,
+        7,
+        &Device::Cpu,
+    )
+    .map_err(|e| e.to_string())?;
     Ok(PipelineBackend::new(pipeline, PlanParser::default()))
 }
 
 /// A 448×252 camera frame (16:9; 144 image tokens).
 fn camera_jpeg() -> Vec<u8> {
     let img = image::RgbImage::from_fn(448, 252, |x, y| {
-        image::Rgb([(x * 7 % 256) as u8, (y * 5 % 256) as u8, ((x + y) % 256) as u8])
+        image::Rgb([
+            (x * 7 % 256) as u8,
+            (y * 5 % 256) as u8,
+            ((x + y) % 256) as u8,
+        ])
     });
     let mut out = Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Jpeg).expect("in-memory JPEG");
+    img.write_to(&mut out, image::ImageFormat::Jpeg)
+        .expect("in-memory JPEG");
     out.into_inner()
 }
 
@@ -85,7 +98,11 @@ fn speech(rel: &str, seconds: f64) -> (Vec<u8>, f64) {
     let reader = hound::WavReader::new(Cursor::new(bytes)).expect("a WAV");
     let spec = reader.spec();
     let n = (seconds * spec.sample_rate as f64) as usize;
-    let samples: Vec<i16> = reader.into_samples::<i16>().take(n).map(|s| s.expect("a sample")).collect();
+    let samples: Vec<i16> = reader
+        .into_samples::<i16>()
+        .take(n)
+        .map(|s| s.expect("a sample"))
+        .collect();
     let mut out = Cursor::new(Vec::new());
     {
         let mut w = hound::WavWriter::new(&mut out, spec).expect("writer");
@@ -94,7 +111,10 @@ fn speech(rel: &str, seconds: f64) -> (Vec<u8>, f64) {
         }
         w.finalize().expect("finalize");
     }
-    (out.into_inner(), samples.len() as f64 / spec.sample_rate as f64)
+    (
+        out.into_inner(),
+        samples.len() as f64 / spec.sample_rate as f64,
+    )
 }
 
 const OPTIONS: &str = r#"{"max_new_tokens": 4, "ignore_eos": true}"#;
@@ -128,7 +148,10 @@ async fn one_shot(base: &str, image: &[u8], wav: &[u8]) -> (f64, f64) {
         .and_then(|b| b.lines().find_map(|l| l.strip_prefix("data: ")))
         .and_then(|d| serde_json::from_str::<Value>(d).ok())
         .expect("a plan event");
-    (first.expect("a token event"), plan["timings"]["ttft_ms"].as_f64().unwrap_or(f64::NAN))
+    (
+        first.expect("a token event"),
+        plan["timings"]["ttft_ms"].as_f64().unwrap_or(f64::NAN),
+    )
 }
 
 struct Streamed {
@@ -141,23 +164,35 @@ struct Streamed {
 /// messages at real-time pace, `command_end`; ms from sending `command_end` to the first token.
 async fn streamed(base: &str, image: &[u8], wav: &[u8], id: &str) -> Streamed {
     let url = format!("{}/v1/stream", base.replacen("http://", "ws://", 1));
-    let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.expect("handshake");
+    let (mut ws, _) = tokio_tungstenite::connect_async(&url)
+        .await
+        .expect("handshake");
     let send = |v: Value| Message::Text(v.to_string().into());
-    ws.send(send(json!({"type": "frame", "timestamp": 0.0}))).await.expect("send");
-    ws.send(Message::Binary(image.to_vec().into())).await.expect("send");
-    tokio::time::sleep(Duration::from_secs(3)).await;
-    let options: Value = serde_json::from_str(OPTIONS).expect("options");
-    ws.send(send(json!({"type": "command_start", "id": id, "audio_format": "wav", "options": options})))
+    ws.send(send(json!({"type": "frame", "timestamp": 0.0})))
         .await
         .expect("send");
+    ws.send(Message::Binary(image.to_vec().into()))
+        .await
+        .expect("send");
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let options: Value = serde_json::from_str(OPTIONS).expect("options");
+    ws.send(send(
+        json!({"type": "command_start", "id": id, "audio_format": "wav", "options": options}),
+    ))
+    .await
+    .expect("send");
     // 100 ms of 16 kHz 16-bit audio per message; the 44-byte header rides with the first.
     let piece = 3200;
     let t0 = Instant::now();
     for (i, chunk) in wav.chunks(piece).enumerate() {
-        ws.send(Message::Binary(chunk.to_vec().into())).await.expect("send");
+        ws.send(Message::Binary(chunk.to_vec().into()))
+            .await
+            .expect("send");
         tokio::time::sleep_until((t0 + Duration::from_millis(100 * (i as u64 + 1))).into()).await;
     }
-    ws.send(send(json!({"type": "command_end", "id": id}))).await.expect("send");
+    ws.send(send(json!({"type": "command_end", "id": id})))
+        .await
+        .expect("send");
     let end = Instant::now();
     let mut first = None;
     loop {
@@ -193,7 +228,9 @@ fn range(v: &[f64]) -> String {
 }
 
 async fn serve(policy: ClampPolicy) -> (String, tokio::sync::oneshot::Sender<()>) {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
     let base = format!("http://{}", listener.local_addr().expect("address"));
     let config = ServerConfig {
         ws: WsLimits {

@@ -36,11 +36,20 @@ async fn frame_and_chunked_command_give_tokens_then_the_one_shot_plan() {
     let (tokens, plan) = c.result_of("c1").await;
     assert_eq!(plan["type"], "plan", "{plan}");
     assert!(!tokens.is_empty());
-    assert_eq!(tokens, plan["text"].as_str().unwrap_or_default(), "the tokens are the text");
+    assert_eq!(
+        tokens,
+        plan["text"].as_str().unwrap_or_default(),
+        "the tokens are the text"
+    );
     let stats = &plan["session"];
-    assert_eq!(stats["rows_streamed"], 100, "two 2 s chunks prefilled while the audio arrived: {stats}");
+    assert_eq!(
+        stats["rows_streamed"], 100,
+        "two 2 s chunks prefilled while the audio arrived: {stats}"
+    );
     assert_eq!(stats["positions_checked"], true);
-    assert!(plan["latency"]["command_end_to_first_token_ms"].as_f64().is_some());
+    assert!(plan["latency"]["command_end_to_first_token_ms"]
+        .as_f64()
+        .is_some());
     let want = one_shot(&server.base, &image, &wav, &greedy(24)).await;
     same_result(&plan, &want);
     // The same command as raw PCM, and the same speech at 44.1 kHz stereo (resampled as it arrives).
@@ -50,9 +59,19 @@ async fn frame_and_chunked_command_give_tokens_then_the_one_shot_plan() {
     let (_, plan) = c.result_of("c2").await;
     same_result(&plan, &want);
     let stereo = fixture(SPEECH_44K);
-    c.command("c3", json!({"audio_format": "wav", "options": greedy(24)}), &stereo, 4321, Duration::ZERO).await;
+    c.command(
+        "c3",
+        json!({"audio_format": "wav", "options": greedy(24)}),
+        &stereo,
+        4321,
+        Duration::ZERO,
+    )
+    .await;
     let (_, plan) = c.result_of("c3").await;
-    same_result(&plan, &one_shot(&server.base, &image, &stereo, &greedy(24)).await);
+    same_result(
+        &plan,
+        &one_shot(&server.base, &image, &stereo, &greedy(24)).await,
+    );
     c.close().await;
     server.stop().await;
 }
@@ -64,8 +83,14 @@ async fn a_second_command_cancels_the_first_mid_generation() {
     let (image, wav, short) = (fixture(IMAGE), fixture(SPEECH), fixture(SHORT));
     let (mut c, _) = Client::open(&server.base, spec).await;
     c.frame(image.clone(), 0.0).await;
-    c.command("long", json!({"audio_format": "wav", "options": greedy(1024)}), &wav, 8000, Duration::ZERO)
-        .await;
+    c.command(
+        "long",
+        json!({"audio_format": "wav", "options": greedy(1024)}),
+        &wav,
+        8000,
+        Duration::ZERO,
+    )
+    .await;
     // Wait until it generates, then speak again.
     loop {
         let e = c.next().await.expect("events");
@@ -73,15 +98,24 @@ async fn a_second_command_cancels_the_first_mid_generation() {
             break;
         }
     }
-    c.command("next", json!({"audio_format": "wav", "options": greedy(16)}), &short, 8000, Duration::ZERO)
-        .await;
+    c.command(
+        "next",
+        json!({"audio_format": "wav", "options": greedy(16)}),
+        &short,
+        8000,
+        Duration::ZERO,
+    )
+    .await;
     let mut cancelled_at = None;
     let plan = loop {
         let e = c.next().await.expect("events");
         match (e["type"].as_str(), e["id"].as_str()) {
             (Some("cancelled"), Some("long")) => cancelled_at = Some(c.events.len()),
             (Some("token"), Some("long")) => {
-                assert!(cancelled_at.is_none(), "a token of the cancelled command after `cancelled`")
+                assert!(
+                    cancelled_at.is_none(),
+                    "a token of the cancelled command after `cancelled`"
+                )
             }
             (Some("plan"), Some("long")) => panic!("the cancelled command finished: {e}"),
             (Some("plan"), Some("next")) => break e,
@@ -91,9 +125,13 @@ async fn a_second_command_cancels_the_first_mid_generation() {
     };
     assert!(cancelled_at.is_some(), "`cancelled` for the first command");
     // The cache went back to the prefix: the second command is exactly the one-shot request.
-    same_result(&plan, &one_shot(&server.base, &image, &short, &greedy(16)).await);
+    same_result(
+        &plan,
+        &one_shot(&server.base, &image, &short, &greedy(16)).await,
+    );
     // `cancel` while the audio arrives.
-    c.send(json!({"type": "command_start", "id": "c3", "audio_format": "wav"})).await;
+    c.send(json!({"type": "command_start", "id": "c3", "audio_format": "wav"}))
+        .await;
     c.send_binary(wav[..20_000].to_vec()).await;
     c.send(json!({"type": "cancel", "id": "c3"})).await;
     let e = c.until("cancelled").await;
@@ -112,7 +150,10 @@ async fn a_frame_during_a_command_serves_the_next_command() {
     let (first, second, wav) = (fixture(IMAGE), fixture(OTHER_IMAGE), fixture(SPEECH));
     let (mut c, _) = Client::open(&server.base, spec).await;
     c.frame(first.clone(), 0.0).await;
-    c.send(json!({"type": "command_start", "id": "a", "audio_format": "wav", "options": greedy(12)})).await;
+    c.send(
+        json!({"type": "command_start", "id": "a", "audio_format": "wav", "options": greedy(12)}),
+    )
+    .await;
     let (head, tail) = wav.split_at(wav.len() / 2);
     c.send_binary(head.to_vec()).await;
     c.frame(second.clone(), 1.0).await;
@@ -120,10 +161,23 @@ async fn a_frame_during_a_command_serves_the_next_command() {
     c.send(json!({"type": "command_end", "id": "a"})).await;
     let (_, a) = c.result_of("a").await;
     same_result(&a, &one_shot(&server.base, &first, &wav, &greedy(12)).await);
-    c.command("b", json!({"audio_format": "wav", "options": greedy(12)}), &wav, 6400, Duration::ZERO).await;
+    c.command(
+        "b",
+        json!({"audio_format": "wav", "options": greedy(12)}),
+        &wav,
+        6400,
+        Duration::ZERO,
+    )
+    .await;
     let (_, b) = c.result_of("b").await;
-    same_result(&b, &one_shot(&server.base, &second, &wav, &greedy(12)).await);
-    assert_ne!(a["usage"], b["usage"], "the two frames have different sizes");
+    same_result(
+        &b,
+        &one_shot(&server.base, &second, &wav, &greedy(12)).await,
+    );
+    assert_ne!(
+        a["usage"], b["usage"],
+        "the two frames have different sizes"
+    );
     c.close().await;
     server.stop().await;
 }
@@ -154,8 +208,14 @@ async fn only_the_log_mel_clamp_separates_a_running_clamp_session_from_the_one_s
             // 0.5 s pieces, 40 ms apart: each is encoded before the next arrives (as in real time),
             // so early chunks see only the log-mel maximum of the audio so far.
             let pace = Duration::from_millis(40);
-            c.command(id, json!({"audio_format": "wav", "options": greedy(24)}), wav, 16_000, pace)
-                .await;
+            c.command(
+                id,
+                json!({"audio_format": "wav", "options": greedy(24)}),
+                wav,
+                16_000,
+                pace,
+            )
+            .await;
             let (_, plan) = c.result_of(id).await;
             let want = one_shot(&server.base, &image, wav, &greedy(24)).await;
             results.push((policy, id, plan, want));
@@ -165,7 +225,10 @@ async fn only_the_log_mel_clamp_separates_a_running_clamp_session_from_the_one_s
     }
     for (policy, id, plan, want) in &results {
         let stats = &plan["session"];
-        eprintln!("{policy:?} {id}: {stats}; same text as one-shot: {}", plan["text"] == want["text"]);
+        eprintln!(
+            "{policy:?} {id}: {stats}; same text as one-shot: {}",
+            plan["text"] == want["text"]
+        );
         let stale = stats["chunks_stale"].as_u64().unwrap_or(0);
         match policy {
             // Stale chunks are re-encoded and re-prefilled (while the audio arrives, or at the end):
@@ -190,7 +253,17 @@ async fn only_the_log_mel_clamp_separates_a_running_clamp_session_from_the_one_s
             .find(|r| r.0 == policy && r.1 == id)
             .map(|r| r.2["session"][field].as_u64().unwrap_or(0))
     };
-    assert!(stat(ClampPolicy::Running, "long", "chunks_stale") > Some(0), "the 60 s clip has stale chunks");
-    assert!(stat(ClampPolicy::Exact, "long", "chunks_refreshed") > Some(0), "re-encoded as the maximum rose");
-    assert_eq!(stat(ClampPolicy::Running, "speech", "chunks_stale"), Some(0), "the 5 s clip has none");
+    assert!(
+        stat(ClampPolicy::Running, "long", "chunks_stale") > Some(0),
+        "the 60 s clip has stale chunks"
+    );
+    assert!(
+        stat(ClampPolicy::Exact, "long", "chunks_refreshed") > Some(0),
+        "re-encoded as the maximum rose"
+    );
+    assert_eq!(
+        stat(ClampPolicy::Running, "speech", "chunks_stale"),
+        Some(0),
+        "the 5 s clip has none"
+    );
 }

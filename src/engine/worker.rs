@@ -69,7 +69,9 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
     };
     let result = catch_unwind(AssertUnwindSafe(|| match &job.task {
         Task::Session(step) => backend.session(step, &mut on_text).map(Output::Step),
-        task => backend.run(task, &mut on_text).map(Output::Completion),
+        task => backend
+            .run(task, &mut on_text)
+            .map(|c| Output::Completion(Box::new(c))),
     }));
     metrics.in_flight.decrement(1.0);
     shared.set_running(None);
@@ -107,7 +109,7 @@ fn cancelled(reason: CancelReason) -> EngineError {
 
 /// What a job produced: a request's completion, or a session step's report.
 enum Output {
-    Completion(Completion),
+    Completion(Box<Completion>),
     Step(StepReport),
 }
 
@@ -146,16 +148,14 @@ fn finish(shared: &Shared, job: &Job, result: Result<Output, EngineError>, start
     shared.record_service_time(now - started);
     match &result {
         Ok(output) => tracing::info!(
-            tokens = output
-                .generation()
-                .map_or(0, |g| g.usage.completion_tokens),
+            tokens = output.generation().map_or(0, |g| g.usage.completion_tokens),
             ms = (now - started).as_secs_f64() * 1e3,
             "done"
         ),
         Err(e) => tracing::info!(error = %e, "failed"),
     }
     let event = match (result, &job.task) {
-        (Ok(Output::Completion(c)), _) => Event::Done(Ok(c)),
+        (Ok(Output::Completion(c)), _) => Event::Done(Ok(*c)),
         (Ok(Output::Step(report)), _) => Event::StepDone(Ok(report)),
         (Err(e), Task::Session(_)) => Event::StepDone(Err(e)),
         (Err(e), _) => Event::Done(Err(e)),

@@ -29,12 +29,14 @@ use std::time::Instant;
 use candle_core::Tensor;
 use serde::Serialize;
 
-pub use job::{PrefixReport, SessionJob, SessionStep, StepReport};
 pub use crate::model::audio_stream::ClampPolicy;
+pub use job::{PrefixReport, SessionJob, SessionStep, StepReport};
 
 use super::media::prepare;
 use super::multimodal::Embeddings;
-use super::request::{AudioInput, Conversation, EncodedMedia, MediaInput, PlanRequest, RequestOptions};
+use super::request::{
+    AudioInput, Conversation, EncodedMedia, MediaInput, PlanRequest, RequestOptions,
+};
 use super::{Pipeline, PipelineError, PlanOutput, Prefilled, Timings};
 use crate::audio::mel::LogMelSpectrogram;
 use crate::audio::wav::AudioClip;
@@ -511,7 +513,8 @@ fn build_prefix(
         .as_ref()
         .map(|i| i.grid_thw.clone())
         .unwrap_or_default();
-    let (ids, positions, _) = prompt_ids(p, &conversation, &counts, &image_grids, frames_for_one_row)?;
+    let (ids, positions, _) =
+        prompt_ids(p, &conversation, &counts, &image_grids, frames_for_one_row)?;
     let special = &p.tokenizer.special;
     let at = ids
         .iter()
@@ -613,4 +616,3 @@ fn stream_error(e: StreamError) -> PipelineError {
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
-

@@ -12,7 +12,9 @@ use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::Message;
 
 pub fn fixture(rel: &str) -> Vec<u8> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel);
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(rel);
     std::fs::read(&path).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()))
 }
 
@@ -56,12 +58,17 @@ impl WsSpec {
         let mut validators = HashMap::new();
         for entry in std::fs::read_dir(Self::dir()).expect("proto/ws exists") {
             let path = entry.expect("a directory entry").path();
-            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_string();
+            let name = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or_default()
+                .to_string();
             let Some(kind) = name.strip_suffix(".schema.json") else {
                 continue;
             };
             let text = std::fs::read_to_string(&path).expect("readable schema");
-            let schema: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let schema: Value =
+                serde_json::from_str(&text).unwrap_or_else(|e| panic!("{name}: {e}"));
             let validator = jsonschema::options()
                 .with_draft(jsonschema::Draft::Draft202012)
                 .with_retriever(Files(Self::dir()))
@@ -77,20 +84,28 @@ impl WsSpec {
             .validators
             .get(schema)
             .unwrap_or_else(|| panic!("proto/ws has no {schema}.schema.json"));
-        v.iter_errors(instance).map(|e| format!("{e} at {}", e.instance_path())).collect()
+        v.iter_errors(instance)
+            .map(|e| format!("{e} at {}", e.instance_path()))
+            .collect()
     }
 
     /// Validates a message against its type's schema and the union of its direction.
     pub fn validate(&self, union: &str, message: &Value) {
-        let kind = message["type"].as_str().unwrap_or_else(|| panic!("no type: {message}"));
+        let kind = message["type"]
+            .as_str()
+            .unwrap_or_else(|| panic!("no type: {message}"));
         for schema in [kind, union] {
             let errors = self.errors(schema, message);
-            assert!(errors.is_empty(), "{message} does not match {schema}: {errors:?}");
+            assert!(
+                errors.is_empty(),
+                "{message} does not match {schema}: {errors:?}"
+            );
         }
     }
 }
 
-type Socket = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+type Socket =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
 /// How a session ended, as the client saw it.
 #[derive(Debug, Clone, PartialEq)]
@@ -112,9 +127,15 @@ pub const EVENT_TIMEOUT: Duration = Duration::from_secs(120);
 impl Client {
     pub async fn connect(base: &str, spec: std::sync::Arc<WsSpec>) -> Client {
         let url = format!("{}/v1/stream", base.replacen("http://", "ws://", 1));
-        let (socket, response) = tokio_tungstenite::connect_async(&url).await.expect("WebSocket handshake");
+        let (socket, response) = tokio_tungstenite::connect_async(&url)
+            .await
+            .expect("WebSocket handshake");
         assert_eq!(response.status().as_u16(), 101);
-        Client { socket, spec, events: Vec::new() }
+        Client {
+            socket,
+            spec,
+            events: Vec::new(),
+        }
     }
 
     /// Connects and reads the `session` event.
@@ -132,20 +153,30 @@ impl Client {
 
     /// Sends text as is (also invalid messages).
     pub async fn send_text(&mut self, text: String) {
-        self.socket.send(Message::Text(text.into())).await.expect("send text");
+        self.socket
+            .send(Message::Text(text.into()))
+            .await
+            .expect("send text");
     }
 
     pub async fn send_binary(&mut self, bytes: Vec<u8>) {
-        self.socket.send(Message::Binary(bytes.into())).await.expect("send binary");
+        self.socket
+            .send(Message::Binary(bytes.into()))
+            .await
+            .expect("send binary");
     }
 
     /// Sends a binary message; the transport's error when the server has gone.
     pub async fn try_send_binary(&mut self, bytes: Vec<u8>) -> Result<(), String> {
-        self.socket.send(Message::Binary(bytes.into())).await.map_err(|e| e.to_string())
+        self.socket
+            .send(Message::Binary(bytes.into()))
+            .await
+            .map_err(|e| e.to_string())
     }
 
     pub async fn frame(&mut self, image: Vec<u8>, timestamp: f64) {
-        self.send(json!({"type": "frame", "timestamp": timestamp})).await;
+        self.send(json!({"type": "frame", "timestamp": timestamp}))
+            .await;
         self.send_binary(image).await;
     }
 
@@ -157,7 +188,8 @@ impl Client {
                 .expect("an event within the timeout");
             match message {
                 Some(Ok(Message::Text(text))) => {
-                    let value: Value = serde_json::from_str(text.as_str()).expect("events are JSON");
+                    let value: Value =
+                        serde_json::from_str(text.as_str()).expect("events are JSON");
                     self.spec.validate("server_event", &value);
                     self.events.push(value.clone());
                     return Ok(value);
@@ -179,7 +211,10 @@ impl Client {
     /// Reads events until one of `kind` (returned) — panics on a session end.
     pub async fn until(&mut self, kind: &str) -> Value {
         loop {
-            let e = self.next().await.unwrap_or_else(|end| panic!("session ended ({end:?}) before {kind}"));
+            let e = self
+                .next()
+                .await
+                .unwrap_or_else(|end| panic!("session ended ({end:?}) before {kind}"));
             if e["type"] == kind {
                 return e;
             }
@@ -198,7 +233,14 @@ impl Client {
     }
 
     /// Streams a command: `command_start`, the audio in `piece`-byte messages, `command_end`.
-    pub async fn command(&mut self, id: &str, start: Value, audio: &[u8], piece: usize, pace: Duration) {
+    pub async fn command(
+        &mut self,
+        id: &str,
+        start: Value,
+        audio: &[u8],
+        piece: usize,
+        pace: Duration,
+    ) {
         let mut start = start;
         start["type"] = json!("command_start");
         start["id"] = json!(id);
@@ -216,7 +258,10 @@ impl Client {
     pub async fn result_of(&mut self, id: &str) -> (String, Value) {
         let mut text = String::new();
         loop {
-            let e = self.next().await.unwrap_or_else(|end| panic!("session ended ({end:?}) before {id}'s result"));
+            let e = self
+                .next()
+                .await
+                .unwrap_or_else(|end| panic!("session ended ({end:?}) before {id}'s result"));
             if e["id"] != id {
                 continue;
             }
@@ -261,8 +306,14 @@ pub fn pcm_of(wav: &[u8]) -> (Vec<u8>, u32) {
     let reader = hound::WavReader::new(std::io::Cursor::new(wav)).expect("a WAV");
     let spec = reader.spec();
     assert_eq!((spec.channels, spec.bits_per_sample), (1, 16));
-    let samples: Vec<i16> = reader.into_samples::<i16>().map(|s| s.expect("a sample")).collect();
-    (samples.iter().flat_map(|s| s.to_le_bytes()).collect(), spec.sample_rate)
+    let samples: Vec<i16> = reader
+        .into_samples::<i16>()
+        .map(|s| s.expect("a sample"))
+        .collect();
+    (
+        samples.iter().flat_map(|s| s.to_le_bytes()).collect(),
+        spec.sample_rate,
+    )
 }
 
 /// The parts of a streamed and a one-shot result that must agree.

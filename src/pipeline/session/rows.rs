@@ -59,9 +59,9 @@ impl AudioRows {
             ClampPolicy::Exact => self.stream.refresh_stale()?,
             ClampPolicy::Running => Vec::new(),
         };
-        let from = refreshed
-            .first()
-            .map_or(cached, |&k| cached.min(first_row_of_chunk(&self.encoder, k)));
+        let from = refreshed.first().map_or(cached, |&k| {
+            cached.min(first_row_of_chunk(&self.encoder, k))
+        });
         let available = self.stream.chunks_encoded() * self.chunk_rows / 2;
         if available <= from {
             return Ok(None);

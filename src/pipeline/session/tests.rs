@@ -61,8 +61,12 @@ impl Case {
     }
 
     fn clip(&self) -> AudioClip {
-        decode_wav_bytes(&self.audio.bytes, &self.audio.origin, &AudioLimits::default())
-            .expect("fixture audio decodes")
+        decode_wav_bytes(
+            &self.audio.bytes,
+            &self.audio.origin,
+            &AudioLimits::default(),
+        )
+        .expect("fixture audio decodes")
     }
 
     fn prefix(&self, seq: u64) -> PrefixSpec {
@@ -150,11 +154,17 @@ fn streamed_command_equals_the_one_shot_plan() {
     assert!(report.rebuilt);
     assert_same_result(&got, &want);
     let gap = logits_gap(&session.first_logits, &want_logits);
-    eprintln!("streamed vs one-shot logits after the prompt: rel L2 {gap:.2e}; {:?}", got.session);
+    eprintln!(
+        "streamed vs one-shot logits after the prompt: rel L2 {gap:.2e}; {:?}",
+        got.session
+    );
     assert!(gap < 1e-5, "rel L2 {gap}");
     let stats = got.session;
     assert!(stats.positions_checked);
-    assert_eq!(stats.rows_streamed, 100, "two chunks of 50 rows before the end");
+    assert_eq!(
+        stats.rows_streamed, 100,
+        "two chunks of 50 rows before the end"
+    );
     assert_eq!(stats.rows_redone, 0);
     let prompt_tokens = got.output.generation.usage.prompt_tokens;
     let closing_text = prompt_tokens - stats.prefix_tokens - stats.audio_rows;
@@ -187,7 +197,10 @@ fn the_prefix_is_reused_and_rewound_between_commands() {
     second.prompt = Some("Turn left at the next junction, then stop.".into());
     let (a, _) = first.streamed(&p, &mut session, 7, 0.25);
     let prefix_tokens = session.cached_tokens();
-    assert_eq!(prefix_tokens, a.session.prefix_tokens, "rewound to the prefix");
+    assert_eq!(
+        prefix_tokens, a.session.prefix_tokens,
+        "rewound to the prefix"
+    );
     // A cancelled generation leaves the cache at the prefix too.
     let clip = first.clip();
     let spec = CommandSpec {
@@ -195,7 +208,9 @@ fn the_prefix_is_reused_and_rewound_between_commands() {
         prompt: None,
         options: options(24),
     };
-    session.start_command(&p, &first.prefix(7), spec).expect("start");
+    session
+        .start_command(&p, &first.prefix(7), spec)
+        .expect("start");
     session.push_audio(&p, &clip.samples).expect("push");
     let mut n = 0;
     let cancelled = session
@@ -214,7 +229,10 @@ fn the_prefix_is_reused_and_rewound_between_commands() {
     );
     assert_eq!(session.cached_tokens(), prefix_tokens);
     let (b, report) = second.streamed(&p, &mut session, 7, 0.25);
-    assert!(!report.rebuilt, "same frame, same system prompt: the prefix stays");
+    assert!(
+        !report.rebuilt,
+        "same frame, same system prompt: the prefix stays"
+    );
     assert_same_result(&b, &second.one_shot(&p).0);
     assert_same_result(&a, &first.one_shot(&p).0);
     // A new frame rebuilds it.
@@ -254,7 +272,10 @@ fn the_whole_clip_clamp_explains_the_running_policy_difference() {
     assert!(exact_gap < 1e-5, "exact: rel L2 {exact_gap}");
     // The only change between the two runs is the clamp of those chunks, and it moves the logits
     // far beyond the float noise of the exact path.
-    assert!(running_gap > 10.0 * exact_gap.max(1e-7), "running: rel L2 {running_gap}");
+    assert!(
+        running_gap > 10.0 * exact_gap.max(1e-7),
+        "running: rel L2 {running_gap}"
+    );
 }
 
 /// A 16-bit mono WAV of `samples`.
@@ -300,7 +321,10 @@ fn a_maximum_that_rises_in_the_last_frames_is_redone_at_the_end() {
     eprintln!("late maximum: {:?}", got.session);
     assert!(got.session.chunks_stale > 0, "stale at the end");
     assert_eq!(got.session.chunks_reencoded, got.session.chunks_stale);
-    assert!(got.session.rows_redone > 0, "the cache was truncated to the first stale chunk");
+    assert!(
+        got.session.rows_redone > 0,
+        "the cache was truncated to the first stale chunk"
+    );
     assert_same_result(&got, &want);
     assert!(logits_gap(&session.first_logits, &want_logits) < 1e-5);
 }
@@ -314,8 +338,9 @@ fn odd_n_window_pairs_rows_across_chunk_edges() {
     json["thinker_config"]["audio_config"]["n_window"] = 7.into();
     let config = crate::config::ModelConfig::from_json_str(&json.to_string(), "odd n_window")
         .expect("config");
-    let tokenizer = crate::prompt::tokenizer::Tokenizer::from_model_dir(&dir, Some(&config.thinker))
-        .expect("tokenizer");
+    let tokenizer =
+        crate::prompt::tokenizer::Tokenizer::from_model_dir(&dir, Some(&config.thinker))
+            .expect("tokenizer");
     let processors = super::super::Processors::from_model_dir(&dir).expect("processors");
     let p = Pipeline::with_random_weights("odd", &config, tokenizer, processors, 3, &Device::Cpu)
         .expect("random pipeline");
@@ -347,10 +372,15 @@ fn commands_need_audio_and_an_open_command() {
         prompt: None,
         options: options(4),
     };
-    session.start_command(&p, &case.prefix(1), spec).expect("start");
+    session
+        .start_command(&p, &case.prefix(1), spec)
+        .expect("start");
     let err = session
         .finish_command(&p, &mut |_| ControlFlow::Continue(()))
         .expect_err("no audio");
     assert!(err.to_string().contains("no audio"), "{err}");
-    assert_eq!(session.cached_tokens(), session.prefix.as_ref().map_or(0, |p| p.ids.len()));
+    assert_eq!(
+        session.cached_tokens(),
+        session.prefix.as_ref().map_or(0, |p| p.ids.len())
+    );
 }

@@ -38,7 +38,10 @@ enum State {
     /// Bytes of a WAV stream before its `data` chunk.
     Header(Vec<u8>),
     /// Samples; `data_left` counts down a WAV data chunk of known size.
-    Samples { layout: Layout, data_left: Option<u64> },
+    Samples {
+        layout: Layout,
+        data_left: Option<u64>,
+    },
 }
 
 pub struct AudioStream {
@@ -274,22 +277,34 @@ fn parse_fmt(fmt: &[u8], origin: &str) -> Result<Layout, AudioError> {
                 0x00, 0x00, 0x00, 0x00, 0x10, 0x00, 0x80, 0x00, 0x00, 0xAA, 0x00, 0x38, 0x9B, 0x71,
             ];
             if fmt[26..40] != GUID_TAIL {
-                return Err(unsupported("a WAVEFORMATEXTENSIBLE sub-format other than PCM or float".into()));
+                return Err(unsupported(
+                    "a WAVEFORMATEXTENSIBLE sub-format other than PCM or float".into(),
+                ));
             }
             match [fmt[24], fmt[25]] {
                 PCM => false,
                 FLOAT => true,
-                _ => return Err(unsupported("a WAVEFORMATEXTENSIBLE sub-format other than PCM or float".into())),
+                _ => {
+                    return Err(unsupported(
+                        "a WAVEFORMATEXTENSIBLE sub-format other than PCM or float".into(),
+                    ))
+                }
             }
         }
-        other => return Err(unsupported(format!("WAV format tag {other:#06x} (only PCM and float)"))),
+        other => {
+            return Err(unsupported(format!(
+                "WAV format tag {other:#06x} (only PCM and float)"
+            )))
+        }
     };
     let sample = match (float, bits, container) {
         (true, 32, 4) => Sample::F32,
-        (false, 8 | 16 | 24 | 32, c) if c as u16 * 8 == bits => Sample::Int(c as usize),
+        (false, 8 | 16 | 24 | 32, c) if c * 8 == bits => Sample::Int(c as usize),
         (float, bits, c) => {
             let kind = if float { "float" } else { "integer" };
-            return Err(unsupported(format!("{bits}-bit {kind} samples in {c}-byte containers")));
+            return Err(unsupported(format!(
+                "{bits}-bit {kind} samples in {c}-byte containers"
+            )));
         }
     };
     Ok(Layout {

@@ -13,7 +13,10 @@ use tracing::Instrument;
 
 use super::audio_in::AudioStream;
 use super::limits::WsLimits;
-use super::protocol::{self, AudioFormat, ClientMessage, ErrorCode, Latency, LimitsView, PlanEvent, ServerEvent, WsError};
+use super::protocol::{
+    self, AudioFormat, ClientMessage, ErrorCode, Latency, LimitsView, PlanEvent, ServerEvent,
+    WsError,
+};
 use super::steps::{Step, StepEvent, Steps};
 use super::SessionSlot;
 use crate::audio::wav::{AudioError, AudioLimits};
@@ -129,7 +132,12 @@ struct Connection {
 }
 
 impl Connection {
-    fn new(app: AppState, limits: Arc<WsLimits>, out: mpsc::Sender<Message>, session_id: String) -> Self {
+    fn new(
+        app: AppState,
+        limits: Arc<WsLimits>,
+        out: mpsc::Sender<Message>,
+        session_id: String,
+    ) -> Self {
         let session = DrivingSession::new(SessionConfig {
             clamp_policy: limits.clamp_policy,
         });
@@ -260,7 +268,9 @@ impl Connection {
         } else {
             (ErrorCode::InvalidMessage, close::POLICY)
         };
-        self.send(WsError::new(code, format!("the connection cannot continue: {text}")).event(None));
+        self.send(
+            WsError::new(code, format!("the connection cannot continue: {text}")).event(None),
+        );
         self.close(close_code, "transport error");
     }
 
@@ -268,7 +278,10 @@ impl Connection {
         match message {
             ClientMessage::Frame { timestamp } => {
                 if !timestamp.is_finite() {
-                    let e = WsError::new(ErrorCode::InvalidMessage, "`timestamp` must be a finite number");
+                    let e = WsError::new(
+                        ErrorCode::InvalidMessage,
+                        "`timestamp` must be a finite number",
+                    );
                     return self.send(e.event(None));
                 }
                 if self.frame_announced {
@@ -376,8 +389,8 @@ impl Connection {
             )));
         }
         self.check_ready().map_err(invalid)?;
-        let checked = check_options(&start.options, &self.app.limits)
-            .map_err(|e| invalid(e.into()))?;
+        let checked =
+            check_options(&start.options, &self.app.limits).map_err(|e| invalid(e.into()))?;
         check_command_text(&start, &self.app.limits).map_err(invalid)?;
         let audio_limits = AudioLimits {
             max_duration_s: self.limits.max_audio_s,
@@ -469,17 +482,21 @@ impl Connection {
         let Some(mut command) = self.command.take() else {
             return Ok(());
         };
-        let result = command.audio.push(bytes).map_err(audio_error).and_then(|samples| {
-            self.open_command(&mut command)?;
-            if !samples.is_empty() {
-                self.steps.push(Step {
-                    step: SessionStep::Audio(samples),
-                    command: Some(command.id.clone()),
-                    deadline: None,
-                });
-            }
-            Ok(())
-        });
+        let result = command
+            .audio
+            .push(bytes)
+            .map_err(audio_error)
+            .and_then(|samples| {
+                self.open_command(&mut command)?;
+                if !samples.is_empty() {
+                    self.steps.push(Step {
+                        step: SessionStep::Audio(samples),
+                        command: Some(command.id.clone()),
+                        deadline: None,
+                    });
+                }
+                Ok(())
+            });
         self.command = Some(command);
         result
     }
@@ -530,7 +547,10 @@ impl Connection {
                 self.after_command();
             }
             _ => {
-                let e = WsError::new(ErrorCode::UnknownCommand, format!("no command {id:?} is open"));
+                let e = WsError::new(
+                    ErrorCode::UnknownCommand,
+                    format!("no command {id:?} is open"),
+                );
                 self.send(e.event(Some(id)));
             }
         }

@@ -48,7 +48,9 @@ impl WsState {
     fn acquire(&self) -> Option<SessionSlot> {
         let max = self.limits.max_sessions;
         self.open
-            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < max).then_some(n + 1))
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                (n < max).then_some(n + 1)
+            })
             .ok()
             .map(|_| SessionSlot(self.open.clone()))
     }

@@ -12,6 +12,8 @@ use crate::server::error::{ApiError, ErrorKind};
 use crate::server::validation::OptionsJson;
 
 /// A client's text message.
+// Parsed and consumed once per message: boxing `CommandStart` would only add an allocation.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ClientMessage {
@@ -305,7 +307,10 @@ mod tests {
             text: "Go".into(),
         })
         .expect("serialises");
-        assert_eq!(e, serde_json::json!({"type": "token", "id": "c1", "text": "Go"}));
+        assert_eq!(
+            e,
+            serde_json::json!({"type": "token", "id": "c1", "text": "Go"})
+        );
         let e = serde_json::to_value(
             WsError::new(ErrorCode::UnexpectedBinary, "no command").event(None),
         )

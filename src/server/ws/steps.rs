@@ -22,6 +22,8 @@ pub struct Step {
 }
 
 /// What [`Steps::next`] reports.
+// Handled as soon as it is produced: boxing `Done` would only add an allocation.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum StepEvent {
     Token {
@@ -49,6 +51,27 @@ pub struct Steps {
     submitted: u64,
 }
 
+/// Appends `step` to `waiting`, merged into the last waiting step where that changes nothing the
+/// model computes: audio of one command concatenates; a frame's prefix supersedes the previous one.
+fn enqueue(waiting: &mut VecDeque<Step>, step: Step) {
+    if let Some(last) = waiting.back_mut() {
+        match (&mut last.step, &step.step) {
+            (SessionStep::Audio(samples), SessionStep::Audio(more)) if last.command == step.command => {
+                samples.extend_from_slice(more);
+                return;
+            }
+            (SessionStep::Prefix(_), SessionStep::Prefix(_))
+                if last.command.is_none() && step.command.is_none() =>
+            {
+                *last = step;
+                return;
+            }
+            _ => {}
+        }
+    }
+    waiting.push_back(step);
+}
+
 impl Steps {
     pub fn new(session: DrivingSession, engine: Engine, session_id: String) -> Self {
         Self {
@@ -65,24 +88,7 @@ impl Steps {
     /// Queues a step, merging audio into a waiting audio step of the same command and letting a
     /// frame's prefix replace a waiting one.
     pub fn push(&mut self, step: Step) {
-        if let Some(last) = self.waiting.back_mut() {
-            match (&mut last.step, &step.step) {
-                (SessionStep::Audio(samples), SessionStep::Audio(more))
-                    if last.command == step.command =>
-                {
-                    samples.extend_from_slice(more);
-                    return;
-                }
-                (SessionStep::Prefix(_), SessionStep::Prefix(_))
-                    if last.command.is_none() && step.command.is_none() =>
-                {
-                    *last = step;
-                    return;
-                }
-                _ => {}
-            }
-        }
-        self.waiting.push_back(step);
+        enqueue(&mut self.waiting, step);
     }
 
     /// Forgets the waiting steps of `command` and cancels its running one.
@@ -119,7 +125,12 @@ impl Steps {
         let step = self.waiting.pop_front()?;
         self.submitted += 1;
         let submission = Submission {
-            id: format!("{}-{}-{}", self.session_id, self.submitted, step.step.name()),
+            id: format!(
+                "{}-{}-{}",
+                self.session_id,
+                self.submitted,
+                step.step.name()
+            ),
             task: Task::Session(SessionJob::new(self.session.clone(), step.step.clone())),
             deadline: step.deadline,
         };
@@ -176,5 +187,62 @@ impl Steps {
             .take()
             .map(|f| f.step)
             .expect("a step is in flight while its events arrive")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::session::{PrefixSpec, SessionFrame};
+
+    fn step(step: SessionStep, command: Option<&str>) -> Step {
+        Step {
+            step,
+            command: command.map(str::to_string),
+            deadline: None,
+        }
+    }
+
+    fn prefix(seq: u64) -> SessionStep {
+        SessionStep::Prefix(PrefixSpec {
+            frame: Some(SessionFrame {
+                seq,
+                image: Arc::new(crate::pipeline::request::EncodedMedia {
+                    bytes: Vec::new(),
+                    origin: "f".into(),
+                }),
+            }),
+            ..PrefixSpec::default()
+        })
+    }
+
+    #[test]
+    fn audio_merges_within_a_command_and_prefixes_supersede() {
+        let mut q = VecDeque::new();
+        enqueue(&mut q, step(prefix(1), None));
+        enqueue(&mut q, step(prefix(2), None));
+        assert_eq!(q.len(), 1);
+        assert_eq!(q[0].step, prefix(2), "the newer frame's prefix replaces the waiting one");
+        enqueue(&mut q, step(SessionStep::Audio(vec![1.0, 2.0]), Some("a")));
+        enqueue(&mut q, step(SessionStep::Audio(vec![3.0]), Some("a")));
+        enqueue(&mut q, step(SessionStep::Audio(vec![4.0]), Some("b")));
+        enqueue(&mut q, step(SessionStep::End, Some("b")));
+        enqueue(&mut q, step(SessionStep::Audio(vec![5.0]), Some("b")));
+        let steps: Vec<_> = q.iter().map(|s| (s.step.clone(), s.command.clone())).collect();
+        assert_eq!(
+            steps,
+            vec![
+                (prefix(2), None),
+                (SessionStep::Audio(vec![1.0, 2.0, 3.0]), Some("a".into())),
+                (SessionStep::Audio(vec![4.0]), Some("b".into())),
+                (SessionStep::End, Some("b".into())),
+                (SessionStep::Audio(vec![5.0]), Some("b".into())),
+            ]
+        );
+        // A command's prefix (a WAV command waiting for its header) is not replaced by a frame's.
+        let mut q = VecDeque::new();
+        enqueue(&mut q, step(prefix(1), Some("a")));
+        enqueue(&mut q, step(prefix(2), None));
+        assert_eq!(q.len(), 2);
     }
 }

@@ -43,7 +43,8 @@ fn hound_wav(spec: hound::WavSpec, frames: usize) -> Vec<u8> {
                 hound::SampleFormat::Float => w.write_sample(x).expect("write"),
                 hound::SampleFormat::Int => {
                     let max = (1i64 << (spec.bits_per_sample - 1)) - 1;
-                    w.write_sample((x as f64 * max as f64) as i32).expect("write")
+                    w.write_sample((x as f64 * max as f64) as i32)
+                        .expect("write")
                 }
             }
         }
@@ -101,7 +102,11 @@ fn a_streaming_header_of_unknown_length_reads_until_the_end() {
     let bytes = hound_wav(spec, 500);
     let want = decode_wav_bytes(&bytes, "w", &AudioLimits::default()).expect("decodes");
     // The data chunk's size field: 0xFFFFFFFF (and 0) as streaming recorders write it.
-    let at = bytes.windows(4).position(|w| w == b"data").expect("data chunk") + 4;
+    let at = bytes
+        .windows(4)
+        .position(|w| w == b"data")
+        .expect("data chunk")
+        + 4;
     for size in [u32::MAX, 0] {
         let mut stream = bytes.clone();
         stream[at..at + 4].copy_from_slice(&size.to_le_bytes());
@@ -117,11 +122,14 @@ fn a_streaming_header_of_unknown_length_reads_until_the_end() {
 
 #[test]
 fn raw_pcm_matches_decode_pcm() {
-    let samples: Vec<i16> = (0..2000).map(|i| ((i * 37) % 65536 - 32768) as i16).collect();
+    let samples: Vec<i16> = (0..2000)
+        .map(|i| ((i * 37) % 65536 - 32768) as i16)
+        .collect();
     let bytes: Vec<u8> = samples.iter().flat_map(|s| s.to_le_bytes()).collect();
     let limits = AudioLimits::default();
     let want = decode_pcm(&bytes, PcmFormat::S16Le, 8_000, 2, "p", &limits).expect("decodes");
-    let got = streamed(&bytes, AudioFormat::PcmS16le, Some(8_000), Some(2), &[3, 5]).expect("streams");
+    let got =
+        streamed(&bytes, AudioFormat::PcmS16le, Some(8_000), Some(2), &[3, 5]).expect("streams");
     assert_eq!(got, want.samples);
     let floats: Vec<u8> = (0..300)
         .flat_map(|i| ((i as f32) / 300.0).to_le_bytes())
@@ -155,7 +163,10 @@ fn bad_streams_are_refused_with_the_problem() {
         streamed(header_only, AudioFormat::Wav, None, None, &[20]),
         Err(AudioError::Truncated { .. })
     ));
-    let nan: Vec<u8> = [0.5f32, f32::NAN].iter().flat_map(|s| s.to_le_bytes()).collect();
+    let nan: Vec<u8> = [0.5f32, f32::NAN]
+        .iter()
+        .flat_map(|s| s.to_le_bytes())
+        .collect();
     assert!(matches!(
         streamed(&nan, AudioFormat::PcmF32le, Some(16_000), None, &[8]),
         Err(AudioError::NonFinite { index: 1, .. })
@@ -164,8 +175,8 @@ fn bad_streams_are_refused_with_the_problem() {
         max_duration_s: 0.01,
         ..limits
     };
-    let mut s = AudioStream::new(AudioFormat::PcmS16le, Some(16_000), None, short, "p")
-        .expect("valid");
+    let mut s =
+        AudioStream::new(AudioFormat::PcmS16le, Some(16_000), None, short, "p").expect("valid");
     assert!(matches!(
         s.push(&vec![0u8; 2 * 161]),
         Err(AudioError::TooLong { .. })
