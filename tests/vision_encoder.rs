@@ -124,3 +124,70 @@ fn missing_weights_name_the_tensor() {
         "{err}"
     );
 }
+
+/// Records the name and shape of every tensor a model asks for, answering with zeros.
+#[derive(Clone, Default)]
+struct Recorder(std::sync::Arc<std::sync::Mutex<Vec<NamedShape>>>);
+
+type NamedShape = (String, Vec<usize>);
+
+impl candle_nn::var_builder::SimpleBackend for Recorder {
+    fn get(
+        &self,
+        s: candle_core::Shape,
+        name: &str,
+        _: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        self.0
+            .lock()
+            .unwrap()
+            .push((name.to_string(), s.dims().to_vec()));
+        Tensor::zeros(s, dtype, dev)
+    }
+
+    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("unexpected unchecked read of {name}")
+    }
+
+    fn contains_tensor(&self, _: &str) -> bool {
+        true
+    }
+}
+
+#[test]
+fn reads_exactly_the_checkpoints_vision_tensors() {
+    let dir = fixture("models/tiny-omni");
+    let config = ModelConfig::from_file(&dir.join("config.json")).unwrap();
+    let recorder = Recorder::default();
+    let vb = VarBuilder::from_backend(Box::new(recorder.clone()), DType::F32, Device::Cpu);
+    VisionEncoder::new(&config.thinker.vision_config, vb.pp("thinker").pp("visual")).unwrap();
+    let mut asked: Vec<NamedShape> = recorder.0.lock().unwrap().clone();
+    asked.sort();
+
+    let mut stored = Vec::new();
+    let index: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("model.safetensors.index.json")).unwrap(),
+    )
+    .unwrap();
+    let mut shards: Vec<&str> = index["weight_map"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    shards.sort_unstable();
+    shards.dedup();
+    for shard in shards {
+        let data = std::fs::read(dir.join(shard)).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&data).unwrap();
+        for (name, view) in st.tensors() {
+            if name.starts_with("thinker.visual.") {
+                stored.push((name, view.shape().to_vec()));
+            }
+        }
+    }
+    stored.sort();
+    assert_eq!(asked, stored);
+}

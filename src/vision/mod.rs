@@ -1,16 +1,19 @@
 //! Vision: camera image decoding and Qwen2-VL-style preprocessing of images and frame sequences.
 //!
 //! `decode` turns file bytes into RGB the way PIL + transformers' `convert_to_rgb` do, `resample` is a
-//! port of PIL's `ImagingResample` (the bicubic resize), `preprocess` is the image processor
-//! (smart resize, rescale, normalise, patch flattening) and `video` groups frames in time.
+//! port of PIL's `ImagingResample` (the bicubic resize), `settings` reads the processor config,
+//! `preprocess` is the image processor (smart resize, rescale, normalise, patch flattening) and `video`
+//! groups frames in time.
 
 pub mod decode;
 pub mod preprocess;
 pub mod resample;
+pub mod settings;
 pub mod video;
 
 pub use decode::{decode_image, load_image, DecodeLimits, RgbImage};
-pub use preprocess::{smart_resize, ImageProcessor, PixelBounds, VisionInput};
+pub use preprocess::{smart_resize, ImageProcessor, VisionInput};
+pub use settings::PixelBounds;
 pub use video::{VideoInput, VideoProcessor};
 
 /// Errors of the vision layer; each names the image (file name, request field) it is about.

@@ -12,7 +12,8 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use super::preprocess::{load_sections, patchify, NormalizeOrder, PatchSettings};
+use super::preprocess::patchify;
+use super::settings::{load_sections, NormalizeOrder, PatchSettings};
 use super::{PixelBounds, RgbImage, VisionError, VisionInput};
 
 /// A preprocessed clip: patches, grid and the timing TMRoPE needs.
