@@ -5,7 +5,8 @@
 
 use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
 
-/// softmax(x) along the last dimension; consumes `x` (its buffer is reused on the CPU).
+/// softmax(x) along the last dimension; consumes `x` and, on the CPU, overwrites its buffer, so no
+/// other handle to that storage (a clone, a view) may be used afterwards.
 pub fn softmax_last_dim(x: Tensor) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == DType::F32 && x.is_contiguous() {
         x.inplace_op1(&SoftmaxInPlace)?;

@@ -108,10 +108,9 @@ fn attend(q: &Tensor, k: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
     let mut parts = Vec::with_capacity(l.div_ceil(chunk));
     for start in (0..l).step_by(chunk) {
         let qc = q.narrow(2, start, chunk.min(l - start))?;
-        let scores = qc.matmul(&kt)?;
-        let dtype = scores.dtype();
-        let probs =
-            fast_softmax::softmax_last_dim(scores.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
+        let dtype = qc.dtype();
+        let scores = qc.matmul(&kt)?.to_dtype(DType::F32)?;
+        let probs = fast_softmax::softmax_last_dim(scores)?.to_dtype(dtype)?;
         parts.push(probs.matmul(v)?);
     }
     if parts.len() == 1 {

@@ -7,6 +7,11 @@
 //! * 16-bit RGB(A) keeps the high byte (PIL unpacks `RGB;16B` that way), 16-bit grey is clipped to
 //!   255 (PIL's `I;16` → `RGB` conversion clips).
 //!
+//! PNG, BMP and WebP decode to PIL's exact pixels. JPEG goes through zune-jpeg (the image crate's
+//! decoder), which is not bit-exact with PIL's libjpeg-turbo: its IDCT, 14-bit colour conversion and
+//! rounded two-step chroma upsampling put ±1–2 on some pixels (after preprocessing: rel L2 2.1e-3 on the
+//! fixture's 4:4:4 camera JPEG, 3–4e-3 on 4:2:0 street scenes, up to 1.2e-2 on noise-heavy q95 4:2:0).
+//!
 //! EXIF orientation is not applied (neither `Image.open` nor the processor applies it). The header is
 //! checked against [`DecodeLimits`] before any pixel buffer is allocated, so a decompression bomb is
 //! refused cheaply.
@@ -32,11 +37,12 @@ pub struct DecodeLimits {
 }
 
 impl Default for DecodeLimits {
-    /// Room for any camera (8K is 33 MP) but far below a bomb: PIL warns from 89 MP.
+    /// Room for any camera or phone photo (8K video is 33 MP, phones 50 MP) but far below a bomb:
+    /// PIL warns from 89 MP and refuses from 179 MP.
     fn default() -> Self {
         Self {
             max_side: 16_384,
-            max_pixels: 40_000_000,
+            max_pixels: 64_000_000,
             max_alloc_bytes: 512 * 1024 * 1024,
         }
     }
