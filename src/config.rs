@@ -359,6 +359,9 @@ pub struct VisionConfig {
     pub out_hidden_size: usize,
     #[serde(default = "defaults::fullatt_block_indexes")]
     pub fullatt_block_indexes: Vec<usize>,
+    /// transformers 5 writes `{"rope_type": "axial", "rope_theta": 10000}`; released files have none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rope_parameters: Option<Value>,
 }
 
 impl Default for VisionConfig {
@@ -371,6 +374,15 @@ impl Default for VisionConfig {
 impl VisionConfig {
     pub fn head_dim(&self) -> usize {
         self.hidden_size / self.num_heads
+    }
+
+    /// Base of the 2-D rotary embedding (10000 unless `rope_parameters` says otherwise).
+    pub fn rope_theta(&self) -> f64 {
+        self.rope_parameters
+            .as_ref()
+            .and_then(|p| p.get("rope_theta"))
+            .and_then(Value::as_f64)
+            .unwrap_or(10_000.0)
     }
 }
 

@@ -25,8 +25,6 @@ pub enum VisionEncoderError {
 
 type Result<T> = std::result::Result<T, VisionEncoderError>;
 
-/// The axial rope base (`rope_parameters.rope_theta` of the vision config, 10000 in every release).
-const ROPE_THETA: f32 = 10_000.0;
 /// RMSNorm epsilon of the vision blocks and the merger (hard-coded in the reference).
 const RMS_EPS: f64 = 1e-6;
 /// Largest attention-score tensor computed at once (elements); longer segments are split by queries.
@@ -184,11 +182,16 @@ struct Rope {
 impl Rope {
     /// `Qwen2_5OmniVisionRotaryEmbedding`: inv_freq = θ^(−2i/(head_dim/2)) for i < head_dim/4, angles
     /// [h·inv, w·inv], computed in f32 as the reference does.
-    fn new(positions: &[[u32; 2]], head_dim: usize, device: &Device) -> candle_core::Result<Self> {
+    fn new(
+        positions: &[[u32; 2]],
+        head_dim: usize,
+        theta: f32,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
         let spatial = head_dim / 2;
         let inv_freq: Vec<f32> = (0..spatial)
             .step_by(2)
-            .map(|i| 1.0 / ROPE_THETA.powf(i as f32 / spatial as f32))
+            .map(|i| 1.0 / theta.powf(i as f32 / spatial as f32))
             .collect();
         let mut angles = Vec::with_capacity(positions.len() * spatial);
         for &[h, w] in positions {
@@ -356,7 +359,12 @@ impl VisionEncoder {
         let permutation = layout.row_permutation(unit);
         let positions = rotary_positions(grid_thw, merge);
         let windowed: Vec<[u32; 2]> = permutation.iter().map(|&r| positions[r as usize]).collect();
-        let rope = Rope::new(&windowed, self.cfg.head_dim(), &self.device)?;
+        let rope = Rope::new(
+            &windowed,
+            self.cfg.head_dim(),
+            self.cfg.rope_theta() as f32,
+            &self.device,
+        )?;
         // Window order keeps every frame in its own row range, so frame segments apply unchanged.
         let full = SegmentPlan::new(&frame_segments(grid_thw), &self.device)?;
         let windows = SegmentPlan::new(&layout.segments, &self.device)?;
