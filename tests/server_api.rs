@@ -9,7 +9,9 @@ use base64::Engine as _;
 use echovla::server::ServerConfig;
 use reqwest::multipart::{Form, Part};
 use serde_json::{json, Value};
-use server_support::{checked_json, jpeg_bytes, metric, parse_sse, wav_bytes, Scripted, Spec, TestServer};
+use server_support::{
+    checked_json, jpeg_bytes, metric, parse_sse, wav_bytes, Scripted, Spec, TestServer,
+};
 
 const B64: base64::engine::GeneralPurpose = base64::engine::general_purpose::STANDARD;
 
@@ -36,26 +38,47 @@ async fn plan_multipart_json_and_stream_on_the_tiny_model() {
     let form = Form::new()
         .text("prompt", "Turn left at the next intersection.")
         .text("options", r#"{"max_new_tokens": 6, "ignore_eos": true}"#);
-    let r = client().post(server.url("/v1/plan")).multipart(form).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/plan"))
+        .multipart(form)
+        .send()
+        .await
+        .expect("POST");
     let (status, multipart) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{multipart}");
     assert_eq!(multipart["model"], "tiny-omni");
     assert_eq!(multipart["usage"]["completion_tokens"], 6);
     assert_eq!(multipart["finish_reason"], "length");
-    assert_eq!(multipart["plan"]["reasoning"].as_str().map(str::trim), multipart["text"].as_str().map(str::trim));
+    assert_eq!(
+        multipart["plan"]["reasoning"].as_str().map(str::trim),
+        multipart["text"].as_str().map(str::trim)
+    );
 
     // The same request as JSON gives the same greedy text.
     let body = json!({"prompt": "Turn left at the next intersection.", "options": {"max_new_tokens": 6, "ignore_eos": true}});
     spec.validate_request("/v1/plan", "post", "application/json", &body);
-    let r = client().post(server.url("/v1/plan")).json(&body).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/plan"))
+        .json(&body)
+        .send()
+        .await
+        .expect("POST");
     let (status, as_json) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{as_json}");
     assert_eq!(as_json["text"], multipart["text"]);
 
     // Streaming: token events concatenate to the final plan event's text.
-    let r = client().post(server.url("/v1/plan?stream=true")).json(&body).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/plan?stream=true"))
+        .json(&body)
+        .send()
+        .await
+        .expect("POST");
     assert_eq!(r.status(), 200);
-    assert!(r.headers()["content-type"].to_str().unwrap_or("").starts_with("text/event-stream"));
+    assert!(r.headers()["content-type"]
+        .to_str()
+        .unwrap_or("")
+        .starts_with("text/event-stream"));
     let events = parse_sse(&r.text().await.expect("stream body"));
     spec.validate_sse("/v1/plan", "post", &events);
     let (last, tokens) = events.split_last().expect("at least the plan event");
@@ -63,7 +86,12 @@ async fn plan_multipart_json_and_stream_on_the_tiny_model() {
     assert!(tokens.iter().all(|e| e.event == "token"));
     let streamed: String = tokens
         .iter()
-        .map(|e| serde_json::from_str::<Value>(&e.data).expect("JSON")["text"].as_str().unwrap_or("").to_string())
+        .map(|e| {
+            serde_json::from_str::<Value>(&e.data).expect("JSON")["text"]
+                .as_str()
+                .unwrap_or("")
+                .to_string()
+        })
         .collect();
     let final_event: Value = serde_json::from_str(&last.data).expect("JSON");
     assert_eq!(final_event["text"], as_json["text"]);
@@ -85,18 +113,31 @@ async fn chat_completions_json_and_stream_on_the_tiny_model() {
         "ignore_eos": true
     });
     spec.validate_request("/v1/chat/completions", "post", "application/json", &body);
-    let r = client().post(server.url("/v1/chat/completions")).json(&body).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/chat/completions"))
+        .json(&body)
+        .send()
+        .await
+        .expect("POST");
     let (status, whole) = checked_json(&spec, "/v1/chat/completions", "post", r).await;
     assert_eq!(status, 200, "{whole}");
     assert_eq!(whole["object"], "chat.completion");
     assert_eq!(whole["usage"]["completion_tokens"], 5);
     assert_eq!(whole["choices"][0]["finish_reason"], "length");
-    let content = whole["choices"][0]["message"]["content"].as_str().unwrap_or("").to_string();
+    let content = whole["choices"][0]["message"]["content"]
+        .as_str()
+        .unwrap_or("")
+        .to_string();
 
     let mut stream_body = body.clone();
     stream_body["stream"] = json!(true);
     stream_body["stream_options"] = json!({"include_usage": true});
-    let r = client().post(server.url("/v1/chat/completions")).json(&stream_body).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/chat/completions"))
+        .json(&stream_body)
+        .send()
+        .await
+        .expect("POST");
     assert_eq!(r.status(), 200);
     let events = parse_sse(&r.text().await.expect("stream body"));
     spec.validate_sse("/v1/chat/completions", "post", &events);
@@ -108,12 +149,25 @@ async fn chat_completions_json_and_stream_on_the_tiny_model() {
     assert_eq!(chunks[0]["choices"][0]["delta"]["role"], "assistant");
     let streamed: String = chunks
         .iter()
-        .filter_map(|c| c["choices"].get(0)?["delta"]["content"].as_str().map(str::to_string))
+        .filter_map(|c| {
+            c["choices"].get(0)?["delta"]["content"]
+                .as_str()
+                .map(str::to_string)
+        })
         .collect();
-    assert_eq!(streamed, content, "streamed deltas equal the non-streamed content");
-    let finish = chunks.iter().find(|c| c["choices"][0]["finish_reason"].is_string()).expect("a finish chunk");
+    assert_eq!(
+        streamed, content,
+        "streamed deltas equal the non-streamed content"
+    );
+    let finish = chunks
+        .iter()
+        .find(|c| c["choices"][0]["finish_reason"].is_string())
+        .expect("a finish chunk");
     assert_eq!(finish["choices"][0]["finish_reason"], "length");
-    assert!(finish["plan"].is_object(), "the plan rides along on the last choice chunk");
+    assert!(
+        finish["plan"].is_object(),
+        "the plan rides along on the last choice chunk"
+    );
     let usage = chunks.last().expect("a usage chunk");
     assert_eq!(usage["choices"], json!([]));
     assert_eq!(usage["usage"], whole["usage"]);
@@ -129,25 +183,53 @@ async fn models_health_ready_and_metrics() {
         let (status, body) = checked_json(&spec, path, "get", r).await;
         assert_eq!(status, 200, "{path}: {body}");
     }
-    let r = client().get(server.url("/v1/models")).send().await.expect("GET");
+    let r = client()
+        .get(server.url("/v1/models"))
+        .send()
+        .await
+        .expect("GET");
     let (_, models) = checked_json(&spec, "/v1/models", "get", r).await;
     assert_eq!(models["data"][0]["id"], "tiny-omni");
     // A request id sent by the client comes back.
-    let r = client().get(server.url("/health")).header("x-request-id", "abc-123").send().await.expect("GET");
+    let r = client()
+        .get(server.url("/health"))
+        .header("x-request-id", "abc-123")
+        .send()
+        .await
+        .expect("GET");
     assert_eq!(r.headers()["x-request-id"], "abc-123");
-    let r = client().get(server.url("/metrics")).send().await.expect("GET");
-    assert!(r.headers()["content-type"].to_str().unwrap_or("").starts_with("text/plain"));
+    let r = client()
+        .get(server.url("/metrics"))
+        .send()
+        .await
+        .expect("GET");
+    assert!(r.headers()["content-type"]
+        .to_str()
+        .unwrap_or("")
+        .starts_with("text/plain"));
     let text = r.text().await.expect("metrics text");
-    assert_eq!(metric(&text, r#"echovla_http_requests_total{route="/health",status="200",code=""}"#), 2.0);
+    assert_eq!(
+        metric(
+            &text,
+            r#"echovla_http_requests_total{route="/health",status="200",code=""}"#
+        ),
+        2.0
+    );
     for series in [
         "echovla_queue_depth",
         "echovla_in_flight",
         "echovla_generated_tokens_total",
         r#"echovla_cancellations_total{reason="client_gone"}"#,
     ] {
-        assert!(metric(&text, series).is_finite(), "{series} missing from:\n{text}");
+        assert!(
+            metric(&text, series).is_finite(),
+            "{series} missing from:\n{text}"
+        );
     }
-    assert!(text.contains("echovla_http_request_duration_seconds_bucket"), "latency histogram");
+    assert!(
+        text.contains("echovla_http_request_duration_seconds_bucket"),
+        "latency histogram"
+    );
     server.stop().await;
 }
 
@@ -163,7 +245,12 @@ async fn multipart_and_json_media_reach_the_engine_decoded() {
         .text("prompt", "describe")
         .text("system", "be brief")
         .text("options", r#"{"max_new_tokens": 7, "temperature": 0.5}"#);
-    let r = client().post(server.url("/v1/plan")).multipart(form).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/plan"))
+        .multipart(form)
+        .send()
+        .await
+        .expect("POST");
     let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{body}");
     let expected = format!(
@@ -174,13 +261,27 @@ async fn multipart_and_json_media_reach_the_engine_decoded() {
     assert_eq!(body["model"], "scripted");
 
     // Frames as JSON with base64 and a data: URL.
-    let frames = vec![B64.encode(&jpeg), format!("data:image/jpeg;base64,{}", B64.encode(&jpeg))];
+    let frames = vec![
+        B64.encode(&jpeg),
+        format!("data:image/jpeg;base64,{}", B64.encode(&jpeg)),
+    ];
     let req = json!({"frames": frames, "audio": B64.encode(&wav), "prompt": "describe", "options": {"fps": 2.0}});
     spec.validate_request("/v1/plan", "post", "application/json", &req);
-    let r = client().post(server.url("/v1/plan")).json(&req).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/plan"))
+        .json(&req)
+        .send()
+        .await
+        .expect("POST");
     let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{body}");
-    assert!(body["text"].as_str().unwrap_or("").starts_with("image 0 frames 2 fps Some(2.0) audio 1.50s@16000"), "{body}");
+    assert!(
+        body["text"]
+            .as_str()
+            .unwrap_or("")
+            .starts_with("image 0 frames 2 fps Some(2.0) audio 1.50s@16000"),
+        "{body}"
+    );
 
     // OpenAI content parts: image_url data URL and input_audio.
     let chat = json!({
@@ -192,12 +293,20 @@ async fn multipart_and_json_media_reach_the_engine_decoded() {
         "max_completion_tokens": 9
     });
     spec.validate_request("/v1/chat/completions", "post", "application/json", &chat);
-    let r = client().post(server.url("/v1/chat/completions")).json(&chat).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/chat/completions"))
+        .json(&chat)
+        .send()
+        .await
+        .expect("POST");
     let (status, body) = checked_json(&spec, "/v1/chat/completions", "post", r).await;
     assert_eq!(status, 200, "{body}");
     assert_eq!(
         body["choices"][0]["message"]["content"],
-        format!("user:image{},user:audio1.50s,user:text max_new_tokens 9", jpeg.len())
+        format!(
+            "user:image{},user:audio1.50s,user:text max_new_tokens 9",
+            jpeg.len()
+        )
     );
     server.stop().await;
 }
@@ -209,8 +318,15 @@ async fn camera_and_voice_on_the_tiny_model() {
     let jpeg = jpeg_bytes(112, 84);
     let wav = wav_bytes(1.2, 16_000);
     let text_only = {
-        let form = Form::new().text("prompt", "go").text("options", r#"{"max_new_tokens": 3}"#);
-        let r = client().post(server.url("/v1/plan")).multipart(form).send().await.expect("POST");
+        let form = Form::new()
+            .text("prompt", "go")
+            .text("options", r#"{"max_new_tokens": 3}"#);
+        let r = client()
+            .post(server.url("/v1/plan"))
+            .multipart(form)
+            .send()
+            .await
+            .expect("POST");
         let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
         assert_eq!(status, 200, "{body}");
         body["usage"]["prompt_tokens"].as_u64().unwrap_or(0)
@@ -220,20 +336,39 @@ async fn camera_and_voice_on_the_tiny_model() {
         .part("audio", Part::bytes(wav.clone()).file_name("cmd.wav"))
         .text("prompt", "go")
         .text("options", r#"{"max_new_tokens": 3}"#);
-    let r = client().post(server.url("/v1/plan")).multipart(form).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/plan"))
+        .multipart(form)
+        .send()
+        .await
+        .expect("POST");
     let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{body}");
     let with_media = body["usage"]["prompt_tokens"].as_u64().unwrap_or(0);
-    assert!(with_media > text_only + 10, "image and audio placeholders: {with_media} vs {text_only}");
-    assert!(body["timings"]["vision_encoder_ms"].as_f64().unwrap_or(0.0) > 0.0, "{body}");
-    assert!(body["timings"]["audio_encoder_ms"].as_f64().unwrap_or(0.0) > 0.0, "{body}");
+    assert!(
+        with_media > text_only + 10,
+        "image and audio placeholders: {with_media} vs {text_only}"
+    );
+    assert!(
+        body["timings"]["vision_encoder_ms"].as_f64().unwrap_or(0.0) > 0.0,
+        "{body}"
+    );
+    assert!(
+        body["timings"]["audio_encoder_ms"].as_f64().unwrap_or(0.0) > 0.0,
+        "{body}"
+    );
 
     // Frames as a video.
     let form = Form::new()
         .part("frame", Part::bytes(jpeg.clone()))
         .part("frame", Part::bytes(jpeg.clone()))
         .text("options", r#"{"max_new_tokens": 2, "fps": 2.0}"#);
-    let r = client().post(server.url("/v1/plan")).multipart(form).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/plan"))
+        .multipart(form)
+        .send()
+        .await
+        .expect("POST");
     let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{body}");
 
@@ -246,9 +381,18 @@ async fn camera_and_voice_on_the_tiny_model() {
         ]}],
         "max_tokens": 3
     });
-    let r = client().post(server.url("/v1/chat/completions")).json(&chat).send().await.expect("POST");
+    let r = client()
+        .post(server.url("/v1/chat/completions"))
+        .json(&chat)
+        .send()
+        .await
+        .expect("POST");
     let (status, body) = checked_json(&spec, "/v1/chat/completions", "post", r).await;
     assert_eq!(status, 200, "{body}");
-    assert_eq!(body["usage"]["prompt_tokens"].as_u64(), Some(with_media), "same prompt as /v1/plan");
+    assert_eq!(
+        body["usage"]["prompt_tokens"].as_u64(),
+        Some(with_media),
+        "same prompt as /v1/plan"
+    );
     server.stop().await;
 }

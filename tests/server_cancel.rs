@@ -26,20 +26,40 @@ async fn a_client_disconnecting_mid_stream_cancels_the_generation() {
     let spec = Spec::load();
     let server = TestServer::tiny(long_generation()).await;
     let client = reqwest::Client::new();
-    let body = json!({"prompt": "keep talking", "options": {"max_new_tokens": 20000, "ignore_eos": true}});
-    let mut r = client.post(server.url("/v1/plan?stream=true")).json(&body).send().await.expect("POST");
+    let body =
+        json!({"prompt": "keep talking", "options": {"max_new_tokens": 20000, "ignore_eos": true}});
+    let mut r = client
+        .post(server.url("/v1/plan?stream=true"))
+        .json(&body)
+        .send()
+        .await
+        .expect("POST");
     assert_eq!(r.status(), 200);
     let mut seen = String::new();
     while !seen.contains("event: token") {
-        let chunk = r.chunk().await.expect("a chunk").expect("the stream goes on");
+        let chunk = r
+            .chunk()
+            .await
+            .expect("a chunk")
+            .expect("the stream goes on");
         seen.push_str(&String::from_utf8_lossy(&chunk));
     }
     drop(r);
-    assert_eq!(wait_metric(&server, GONE, 1.0).await, 1.0, "the disconnect was noticed");
+    assert_eq!(
+        wait_metric(&server, GONE, 1.0).await,
+        1.0,
+        "the disconnect was noticed"
+    );
     let text = server.metrics().await;
-    assert_eq!(metric(&text, r#"echovla_jobs_total{outcome="cancelled"}"#), 1.0);
+    assert_eq!(
+        metric(&text, r#"echovla_jobs_total{outcome="cancelled"}"#),
+        1.0
+    );
     let generated = metric(&text, "echovla_generated_tokens_total");
-    assert!(generated < 20_000.0, "the work stopped early: {generated} tokens");
+    assert!(
+        generated < 20_000.0,
+        "the work stopped early: {generated} tokens"
+    );
     assert_eq!(metric(&text, "echovla_in_flight"), 0.0);
 
     // The worker is free again.
@@ -68,7 +88,11 @@ async fn a_client_giving_up_on_a_plain_request_cancels_it() {
         .build()
         .expect("a client");
     let started = Instant::now();
-    let result = client.post(server.url("/v1/plan")).json(&json!({"prompt": "go"})).send().await;
+    let result = client
+        .post(server.url("/v1/plan"))
+        .json(&json!({"prompt": "go"}))
+        .send()
+        .await;
     assert!(result.is_err(), "the client timed out");
     assert_eq!(wait_metric(&server, GONE, 1.0).await, 1.0);
     let generated = metric(&server.metrics().await, "echovla_generated_tokens_total");
@@ -98,9 +122,15 @@ async fn a_deadline_answers_504() {
         .await
         .expect("POST");
     let (status, err) = checked_json(&spec, "/v1/plan", "post", r).await;
-    assert_eq!((status, err["error"]["code"].as_str()), (504, Some("deadline_exceeded")));
+    assert_eq!(
+        (status, err["error"]["code"].as_str()),
+        (504, Some("deadline_exceeded"))
+    );
     let text = server.metrics().await;
-    assert_eq!(metric(&text, r#"echovla_cancellations_total{reason="deadline"}"#), 1.0);
+    assert_eq!(
+        metric(&text, r#"echovla_cancellations_total{reason="deadline"}"#),
+        1.0
+    );
     server.stop().await;
 }
 
@@ -133,13 +163,22 @@ async fn shutdown_drains_then_cancels_what_still_runs() {
         body.push_str(&String::from_utf8_lossy(&chunk));
     }
     let drained_after = signalled.elapsed();
-    assert!(drained_after >= Duration::from_millis(250), "in-flight work had its drain time: {drained_after:?}");
-    assert!(drained_after < Duration::from_secs(5), "then it was cancelled: {drained_after:?}");
+    assert!(
+        drained_after >= Duration::from_millis(250),
+        "in-flight work had its drain time: {drained_after:?}"
+    );
+    assert!(
+        drained_after < Duration::from_secs(5),
+        "then it was cancelled: {drained_after:?}"
+    );
     let events = parse_sse(&body);
     spec.validate_sse("/v1/plan", "post", &events);
     let last = events.last().expect("events");
     assert_eq!(last.event, "error");
     assert!(last.data.contains("shutting_down"), "{}", last.data);
-    assert_eq!(server.engine.state(), echovla::engine::EngineState::Draining);
+    assert_eq!(
+        server.engine.state(),
+        echovla::engine::EngineState::Draining
+    );
     server.stop().await;
 }

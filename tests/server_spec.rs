@@ -12,13 +12,18 @@ use server_support::{Scripted, Spec, TestServer};
 #[test]
 fn every_component_schema_compiles_and_rejects_a_wrong_instance() {
     let spec = Spec::load();
-    let schemas = spec.doc()["components"]["schemas"].as_object().expect("components.schemas");
+    let schemas = spec.doc()["components"]["schemas"]
+        .as_object()
+        .expect("components.schemas");
     assert!(schemas.len() > 20);
     for name in schemas.keys() {
         // A string is valid for none of the object schemas; the call panics if a schema cannot compile.
         let errors = spec.errors_at(&format!("/components/schemas/{name}"), &json!(12345));
         let accepts_numbers = matches!(name.as_str(), "ContentPart" | "FinishReason" | "Frame");
-        assert!(!errors.is_empty() || accepts_numbers, "{name} accepted a bare number");
+        assert!(
+            !errors.is_empty() || accepts_numbers,
+            "{name} accepted a bare number"
+        );
     }
     let good = json!({
         "id": "plan-1", "object": "plan", "created": 1, "model": "m", "text": "t",
@@ -28,7 +33,9 @@ fn every_component_schema_compiles_and_rejects_a_wrong_instance() {
         "timings": {"preprocess_ms": 0, "audio_encoder_ms": 0, "vision_encoder_ms": 0, "prefill_ms": 0,
                     "ttft_ms": 0, "decode_tokens_per_s": 0, "total_ms": 0}
     });
-    assert!(spec.errors_at("/components/schemas/PlanResponse", &good).is_empty());
+    assert!(spec
+        .errors_at("/components/schemas/PlanResponse", &good)
+        .is_empty());
     for broken in [
         {
             let mut b = good.clone();
@@ -51,7 +58,12 @@ fn every_component_schema_compiles_and_rejects_a_wrong_instance() {
             b
         },
     ] {
-        assert!(!spec.errors_at("/components/schemas/PlanResponse", &broken).is_empty(), "{broken}");
+        assert!(
+            !spec
+                .errors_at("/components/schemas/PlanResponse", &broken)
+                .is_empty(),
+            "{broken}"
+        );
     }
 }
 
@@ -65,7 +77,10 @@ fn required_lists_name_properties() {
                     for r in req {
                         assert!(r.is_string(), "{at}: required entry {r} is not a string");
                         if let Some(props) = o.get("properties").and_then(Value::as_object) {
-                            assert!(props.contains_key(r.as_str().unwrap_or("")), "{at}: {r} not in properties");
+                            assert!(
+                                props.contains_key(r.as_str().unwrap_or("")),
+                                "{at}: {r} not in properties"
+                            );
                         }
                     }
                 }
@@ -73,7 +88,10 @@ fn required_lists_name_properties() {
                     walk(v, &format!("{at}/{k}"));
                 }
             }
-            Value::Array(a) => a.iter().enumerate().for_each(|(i, v)| walk(v, &format!("{at}/{i}"))),
+            Value::Array(a) => a
+                .iter()
+                .enumerate()
+                .for_each(|(i, v)| walk(v, &format!("{at}/{i}"))),
             _ => {}
         }
     }
@@ -83,7 +101,13 @@ fn required_lists_name_properties() {
 #[tokio::test]
 async fn documented_routes_are_the_served_routes() {
     let spec = Spec::load();
-    let server = TestServer::start(ServerConfig::default(), || Ok(Scripted { tokens: 1, delay: Duration::ZERO })).await;
+    let server = TestServer::start(ServerConfig::default(), || {
+        Ok(Scripted {
+            tokens: 1,
+            delay: Duration::ZERO,
+        })
+    })
+    .await;
     server.wait_ready().await;
     let client = reqwest::Client::new();
     let paths = spec.doc()["paths"].as_object().expect("paths");
@@ -91,7 +115,14 @@ async fn documented_routes_are_the_served_routes() {
     documented.sort();
     assert_eq!(
         documented,
-        ["/health", "/metrics", "/ready", "/v1/chat/completions", "/v1/models", "/v1/plan"]
+        [
+            "/health",
+            "/metrics",
+            "/ready",
+            "/v1/chat/completions",
+            "/v1/models",
+            "/v1/plan"
+        ]
     );
     for (path, ops) in paths {
         for method in ["get", "post"] {
@@ -99,11 +130,22 @@ async fn documented_routes_are_the_served_routes() {
                 "get" => client.get(server.url(path)),
                 _ => client.post(server.url(path)).json(&json!({})),
             };
-            let status = req.send().await.expect("the server answers").status().as_u16();
+            let status = req
+                .send()
+                .await
+                .expect("the server answers")
+                .status()
+                .as_u16();
             if ops.get(method).is_some() {
-                assert!(status != 404 && status != 405, "{method} {path} is documented but answers {status}");
+                assert!(
+                    status != 404 && status != 405,
+                    "{method} {path} is documented but answers {status}"
+                );
             } else {
-                assert_eq!(status, 405, "{method} {path} is not documented but answers {status}");
+                assert_eq!(
+                    status, 405,
+                    "{method} {path} is not documented but answers {status}"
+                );
             }
         }
     }

@@ -18,11 +18,17 @@ pub enum EngineError {
     #[error("the request's deadline passed before it finished")]
     DeadlineExceeded,
     #[error(transparent)]
-    Backend(#[from] PipelineError),
+    Backend(Box<PipelineError>),
     #[error("the request crashed the model worker (contained): {0}")]
     Panicked(String),
     #[error("the model worker stopped")]
     WorkerGone,
+}
+
+impl From<PipelineError> for EngineError {
+    fn from(e: PipelineError) -> Self {
+        EngineError::Backend(Box::new(e))
+    }
 }
 
 impl EngineError {

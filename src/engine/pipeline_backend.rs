@@ -86,5 +86,6 @@ fn plan_conversation(req: &PlanRequest) -> Conversation {
     conversation
 }
 
-const DEFAULT_PLAN_PROMPT: &str = "Analyse the spoken command and how it sounds, infer the user's emotion, \
+const DEFAULT_PLAN_PROMPT: &str =
+    "Analyse the spoken command and how it sounds, infer the user's emotion, \
 then plan the ego vehicle's trajectory for the next 3 seconds.";

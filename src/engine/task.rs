@@ -37,7 +37,8 @@ pub enum Event {
     Started,
     /// A text delta.
     Token(String),
-    Done(Result<Completion, EngineError>),
+    /// Boxed: a completion is large next to a token.
+    Done(Box<Result<Completion, EngineError>>),
 }
 
 /// A task as submitted.
@@ -111,7 +112,7 @@ impl JobHandle {
         let event = match self.events.recv().await {
             Some(event) => event,
             // The worker dropped the job without a `Done`: only possible if the worker thread died.
-            None => Event::Done(Err(EngineError::WorkerGone)),
+            None => Event::Done(Box::new(Err(EngineError::WorkerGone))),
         };
         if matches!(event, Event::Done(_)) {
             self.finished = true;
@@ -123,7 +124,7 @@ impl JobHandle {
     pub async fn finish(mut self) -> Result<Completion, EngineError> {
         while let Some(event) = self.next().await {
             if let Event::Done(result) = event {
-                return result;
+                return *result;
             }
         }
         Err(EngineError::WorkerGone)

@@ -127,7 +127,7 @@ async fn streams_tokens_then_the_completion() {
         match job.next().await {
             Some(Event::Token(t)) => deltas.push(t),
             Some(Event::Started) => {}
-            Some(Event::Done(result)) => break result.expect("completes"),
+            Some(Event::Done(result)) => break (*result).expect("completes"),
             None => panic!("stream ended without Done"),
         }
     };

@@ -83,7 +83,7 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
                 _ => Ok(completion),
             }
         }
-        Ok(Err(e)) => Err(EngineError::Backend(e)),
+        Ok(Err(e)) => Err(EngineError::from(e)),
         Err(payload) => {
             let message = panic_message(&*payload);
             tracing::error!(panic = %message, "a request panicked in the model worker; contained");
@@ -132,7 +132,7 @@ fn finish(shared: &Shared, job: &Job, result: Result<Completion, EngineError>, s
         Err(e) => tracing::info!(error = %e, "failed"),
     }
     // The caller may be gone already; nothing to do then.
-    let _ = job.events.send(Event::Done(result));
+    let _ = job.events.send(Event::Done(Box::new(result)));
 }
 
 fn panic_message(payload: &(dyn Any + Send)) -> String {

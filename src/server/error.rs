@@ -193,9 +193,7 @@ mod tests {
         });
         assert_eq!(full.status(), StatusCode::TOO_MANY_REQUESTS);
         assert_eq!(full.retry_after_s, Some(7));
-        let client = ApiError::from(EngineError::Backend(PipelineError::InvalidRequest(
-            "x".into(),
-        )));
+        let client = ApiError::from(EngineError::from(PipelineError::InvalidRequest("x".into())));
         assert_eq!(client.status(), StatusCode::UNPROCESSABLE_ENTITY);
         assert_eq!(
             ApiError::from(EngineError::Loading).status(),

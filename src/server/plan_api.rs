@@ -77,10 +77,12 @@ pub async fn handle(
     let raw = match media_type(&headers).as_deref() {
         Some("multipart/form-data") => read_multipart(request, &app).await?,
         Some("application/json") => read_json(request, &app).await?,
-        other => return Err(ApiError::unsupported(format!(
+        other => {
+            return Err(ApiError::unsupported(format!(
             "Content-Type {} is not accepted here: send multipart/form-data or application/json",
             other.unwrap_or("(none)")
-        ))),
+        )))
+        }
     };
     let limits = app.limits.clone();
     let (request, deadline) = tokio::task::spawn_blocking(move || check_plan(raw, &limits))

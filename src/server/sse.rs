@@ -36,7 +36,7 @@ pub fn respond<W: EventWriter>(
                     Some(JobEvent::Token(text)) => pending.push_back(writer.token(text)),
                     Some(JobEvent::Started) => {}
                     Some(JobEvent::Done(result)) => {
-                        pending.extend(writer.done(result));
+                        pending.extend(writer.done(*result));
                         job = None;
                     }
                     None => job = None,

@@ -101,7 +101,9 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
 fn check_pixel_bounds(prefix: &str, lo: Option<usize>, hi: Option<usize>) -> Result<(), ApiError> {
     for (name, v) in [("min_pixels", lo), ("max_pixels", hi)] {
         if v == Some(0) {
-            return Err(ApiError::unprocessable(format!("{prefix}{name} must be > 0")));
+            return Err(ApiError::unprocessable(format!(
+                "{prefix}{name} must be > 0"
+            )));
         }
     }
     if let (Some(lo), Some(hi)) = (lo, hi) {

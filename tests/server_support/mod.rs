@@ -22,8 +22,12 @@ pub fn tiny_omni_dir() -> PathBuf {
 
 pub fn load_tiny_omni() -> Result<PipelineBackend, String> {
     let dir = tiny_omni_dir();
-    let pipeline = Pipeline::load(&dir.to_string_lossy(), &candle_core::Device::Cpu, &Default::default())
-        .map_err(|e| e.to_string())?;
+    let pipeline = Pipeline::load(
+        &dir.to_string_lossy(),
+        &candle_core::Device::Cpu,
+        &Default::default(),
+    )
+    .map_err(|e| e.to_string())?;
     Ok(PipelineBackend::new(pipeline, PlanParser::default()))
 }
 
@@ -48,8 +52,12 @@ impl TestServer {
         B: Backend,
         F: FnOnce() -> Result<B, String> + Send + 'static,
     {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind 127.0.0.1:0");
-        let addr = listener.local_addr().expect("a bound socket has an address");
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind 127.0.0.1:0");
+        let addr = listener
+            .local_addr()
+            .expect("a bound socket has an address");
         let server = Server::new(config, load);
         let engine = server.engine().clone();
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
@@ -94,7 +102,9 @@ impl TestServer {
         let result = tokio::time::timeout(Duration::from_secs(60), self.join)
             .await
             .expect("the server stops within a minute");
-        result.expect("the server task did not panic").expect("serve returned Ok");
+        result
+            .expect("the server task did not panic")
+            .expect("serve returned Ok");
     }
 
     pub async fn metrics(&self) -> String {
@@ -110,7 +120,13 @@ impl TestServer {
 /// The value of one series line (`name{labels}`) in Prometheus text; NaN when absent.
 pub fn metric(text: &str, series: &str) -> f64 {
     text.lines()
-        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.trim().parse().ok())
+        .find_map(|l| {
+            l.strip_prefix(series)?
+                .strip_prefix(' ')?
+                .trim()
+                .parse()
+                .ok()
+        })
         .unwrap_or(f64::NAN)
 }
 
@@ -215,16 +231,29 @@ impl Spec {
     }
 
     /// Validates a JSON body against the spec for this route, status and content type.
-    pub fn validate_response(&self, path: &str, method: &str, status: u16, content_type: &str, body: &Value) {
+    pub fn validate_response(
+        &self,
+        path: &str,
+        method: &str,
+        status: u16,
+        content_type: &str,
+        body: &Value,
+    ) {
         let ct = content_type.replace('/', "~1");
-        let pointer = format!("{}/content/{ct}/schema", self.response_pointer(path, method, status));
+        let pointer = format!(
+            "{}/content/{ct}/schema",
+            self.response_pointer(path, method, status)
+        );
         self.validate_at(&pointer, body);
     }
 
     /// Validates each SSE event's data against the operation's `x-sse-events`.
     pub fn validate_sse(&self, path: &str, method: &str, events: &[SseEvent]) {
         let base = self.response_pointer(path, method, 200);
-        let terminator = self.doc.pointer(&format!("{base}/x-sse-terminator")).and_then(Value::as_str);
+        let terminator = self
+            .doc
+            .pointer(&format!("{base}/x-sse-terminator"))
+            .and_then(Value::as_str);
         for (i, e) in events.iter().enumerate() {
             if Some(e.data.as_str()) == terminator {
                 assert_eq!(i, events.len() - 1, "{:?} is the last event", terminator);
@@ -240,12 +269,20 @@ impl Spec {
     pub fn validate_request(&self, path: &str, method: &str, content_type: &str, body: &Value) {
         let escaped = path.replace('/', "~1");
         let ct = content_type.replace('/', "~1");
-        self.validate_at(&format!("/paths/{escaped}/{method}/requestBody/content/{ct}/schema"), body);
+        self.validate_at(
+            &format!("/paths/{escaped}/{method}/requestBody/content/{ct}/schema"),
+            body,
+        );
     }
 }
 
 /// Validates a reqwest response's JSON body against the spec; returns the status and body.
-pub async fn checked_json(spec: &Spec, path: &str, method: &str, response: reqwest::Response) -> (u16, Value) {
+pub async fn checked_json(
+    spec: &Spec,
+    path: &str,
+    method: &str,
+    response: reqwest::Response,
+) -> (u16, Value) {
     let status = response.status().as_u16();
     let ct = response
         .headers()
@@ -253,8 +290,14 @@ pub async fn checked_json(spec: &Spec, path: &str, method: &str, response: reqwe
         .and_then(|v| v.to_str().ok())
         .unwrap_or("")
         .to_string();
-    assert!(ct.starts_with("application/json"), "{path} {status}: content-type {ct:?}");
-    assert!(response.headers().contains_key("x-request-id"), "every response carries x-request-id");
+    assert!(
+        ct.starts_with("application/json"),
+        "{path} {status}: content-type {ct:?}"
+    );
+    assert!(
+        response.headers().contains_key("x-request-id"),
+        "every response carries x-request-id"
+    );
     let body: Value = response.json().await.expect("a JSON body");
     spec.validate_response(path, method, status, "application/json", &body);
     (status, body)
@@ -284,9 +327,12 @@ pub fn wav_bytes(duration_s: f64, sample_rate_hz: u32) -> Vec<u8> {
 
 /// A JPEG of a gradient.
 pub fn jpeg_bytes(width: u32, height: u32) -> Vec<u8> {
-    let img = image::RgbImage::from_fn(width, height, |x, y| image::Rgb([(x % 256) as u8, (y % 256) as u8, 128]));
+    let img = image::RgbImage::from_fn(width, height, |x, y| {
+        image::Rgb([(x % 256) as u8, (y % 256) as u8, 128])
+    });
     let mut out = Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Jpeg).expect("in-memory JPEG");
+    img.write_to(&mut out, image::ImageFormat::Jpeg)
+        .expect("in-memory JPEG");
     out.into_inner()
 }
 
@@ -302,7 +348,11 @@ impl Backend for Scripted {
         "scripted".into()
     }
 
-    fn run(&mut self, task: &Task, on_text: &mut dyn FnMut(&str) -> ControlFlow<()>) -> Result<Completion, PipelineError> {
+    fn run(
+        &mut self,
+        task: &Task,
+        on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<Completion, PipelineError> {
         let (summary, prompt) = describe(task);
         if prompt.as_deref() == Some("panic") {
             panic!("scripted panic inside a request");
@@ -357,7 +407,10 @@ fn describe(task: &Task) -> (String, Option<String>) {
             );
             (summary, req.prompt.clone())
         }
-        Task::Chat { conversation, options } => {
+        Task::Chat {
+            conversation,
+            options,
+        } => {
             let mut parts = Vec::new();
             let mut last_text = None;
             for m in conversation {
@@ -367,8 +420,12 @@ fn describe(task: &Task) -> (String, Option<String>) {
                             last_text = Some(t.clone());
                             format!("{}:text", m.role)
                         }
-                        Part::Image(MediaInput::Image(img)) => format!("{}:image{}", m.role, img.bytes.len()),
-                        Part::Audio(MediaInput::Audio(echovla::pipeline::request::AudioInput::Samples(c))) => {
+                        Part::Image(MediaInput::Image(img)) => {
+                            format!("{}:image{}", m.role, img.bytes.len())
+                        }
+                        Part::Audio(MediaInput::Audio(
+                            echovla::pipeline::request::AudioInput::Samples(c),
+                        )) => {
                             format!("{}:audio{:.2}s", m.role, c.duration_s())
                         }
                         _ => format!("{}:other", m.role),
