@@ -153,6 +153,13 @@ fn battery() -> Vec<Case> {
             "payload_too_large",
         ),
         case(
+            "oversized multipart body",
+            "/v1/plan",
+            Multipart(form_with("image", vec![0xFF; 300 * 1024])),
+            413,
+            "payload_too_large",
+        ),
+        case(
             "audio too long",
             "/v1/plan",
             Multipart(form_with("audio", wav_bytes(3.0, 16_000))),

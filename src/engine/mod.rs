@@ -162,16 +162,17 @@ impl Engine {
         }
         let (tx, rx) = mpsc::unbounded_channel();
         let cancel = CancelToken::new();
+        let deadline = submission.deadline;
         let job = Job {
             id: submission.id.clone(),
             task: submission.task,
-            deadline: submission.deadline,
+            deadline,
             cancel: cancel.clone(),
             events: tx,
             submitted_at: Instant::now(),
         };
         match self.shared.queue.try_push(job) {
-            Ok(_) => Ok(JobHandle::new(submission.id, rx, cancel)),
+            Ok(_) => Ok(JobHandle::new(submission.id, rx, cancel, deadline)),
             Err(PushError::Full(_)) => Err(EngineError::QueueFull {
                 capacity: self.shared.queue.capacity(),
                 retry_after_s: self.retry_after_s(),

@@ -81,12 +81,14 @@ impl Job {
 }
 
 /// The caller's side of a submitted job. Dropping it cancels the job (the worker notices the closed
-/// channel at its next token).
+/// channel at its next token). The deadline is enforced here too, so that a job still waiting in the
+/// queue (or in a long prefill) answers on time.
 #[derive(Debug)]
 pub struct JobHandle {
     pub id: String,
     events: mpsc::UnboundedReceiver<Event>,
     cancel: CancelToken,
+    deadline: Option<Instant>,
     finished: bool,
 }
 
@@ -95,11 +97,13 @@ impl JobHandle {
         id: String,
         events: mpsc::UnboundedReceiver<Event>,
         cancel: CancelToken,
+        deadline: Option<Instant>,
     ) -> Self {
         Self {
             id,
             events,
             cancel,
+            deadline,
             finished: false,
         }
     }
@@ -109,10 +113,19 @@ impl JobHandle {
         if self.finished {
             return None;
         }
-        let event = match self.events.recv().await {
-            Some(event) => event,
+        let received = match self.deadline {
+            Some(deadline) => tokio::time::timeout_at(deadline.into(), self.events.recv()).await,
+            None => Ok(self.events.recv().await),
+        };
+        let event = match received {
+            Ok(Some(event)) => event,
             // The worker dropped the job without a `Done`: only possible if the worker thread died.
-            None => Event::Done(Box::new(Err(EngineError::WorkerGone))),
+            Ok(None) => Event::Done(Box::new(Err(EngineError::WorkerGone))),
+            Err(_elapsed) => {
+                // The worker sees the reason when it reaches the job, and records it.
+                self.cancel.cancel(CancelReason::Deadline);
+                Event::Done(Box::new(Err(EngineError::DeadlineExceeded)))
+            }
         };
         if matches!(event, Event::Done(_)) {
             self.finished = true;

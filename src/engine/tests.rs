@@ -249,6 +249,41 @@ async fn a_deadline_stops_a_running_job() {
 }
 
 #[tokio::test]
+async fn a_deadline_answers_on_time_while_queued() {
+    let s = setup(4, 1000, 2);
+    let mut running = s.engine.submit(chat("long")).expect("admitted");
+    assert!(matches!(running.next().await, Some(Event::Started)));
+    let mut queued = chat("queued");
+    queued.deadline = Some(Instant::now() + Duration::from_millis(50));
+    let started = Instant::now();
+    let result = s.engine.submit(queued).expect("admitted").finish().await;
+    assert!(
+        matches!(result, Err(EngineError::DeadlineExceeded)),
+        "{result:?}"
+    );
+    assert!(
+        started.elapsed() < Duration::from_millis(1000),
+        "{:?}",
+        started.elapsed()
+    );
+    drop(running);
+    // The worker skips the expired job without running it and records why.
+    let next = s
+        .engine
+        .submit(chat("short"))
+        .expect("admitted")
+        .finish()
+        .await;
+    assert!(next.is_ok());
+    let text = s.prometheus.render();
+    assert_eq!(
+        metric(&text, "echovla_cancellations_total{reason=\"deadline\"}"),
+        1.0
+    );
+    assert!(s.produced.load(Ordering::SeqCst) < 200);
+}
+
+#[tokio::test]
 async fn explicit_cancel_and_shutdown() {
     let s = setup(4, 1000, 2);
     let mut first = s.engine.submit(chat("first")).expect("admitted");
