@@ -126,11 +126,9 @@ async fn a_deadline_answers_504() {
         (status, err["error"]["code"].as_str()),
         (504, Some("deadline_exceeded"))
     );
-    let text = server.metrics().await;
-    assert_eq!(
-        metric(&text, r#"echovla_cancellations_total{reason="deadline"}"#),
-        1.0
-    );
+    // The worker records the cancellation when it next looks at the job, just after the answer.
+    let deadline = r#"echovla_cancellations_total{reason="deadline"}"#;
+    assert_eq!(wait_metric(&server, deadline, 1.0).await, 1.0);
     server.stop().await;
 }
 
