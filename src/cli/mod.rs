@@ -11,6 +11,7 @@ pub mod inspect;
 pub mod modulate;
 pub mod plan;
 pub mod plot;
+pub mod serve;
 
 use clap::{Parser, Subcommand};
 
@@ -49,6 +50,8 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Bird's-eye-view plot of predicted vs. ground-truth trajectories (speed as colour).
     Plot(plot::PlotArgs),
+    /// HTTP server: /v1/plan, OpenAI-compatible /v1/chat/completions, /metrics.
+    Serve(serve::ServeArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -63,5 +66,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Modulate(args) => modulate::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Plot(args) => plot::run(args),
+        Command::Serve(args) => serve::run(args),
     }
 }

@@ -74,11 +74,7 @@ fn parse_kind(s: &str) -> Result<PartKind, String> {
 
 pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let pipeline = load_pipeline(&args.model)?;
-    let constrain_cot = match args.constrain.as_deref() {
-        Some("cot") => true,
-        Some(_) => false,
-        None => pipeline.is_demo(),
-    };
+    let constrain_cot = args.constrain.as_deref().map(|c| c == "cot");
     let req = PlanRequest {
         image: args.image.as_deref().map(read_media).transpose()?,
         frames: args
