@@ -8,7 +8,7 @@ use clap::Args;
 use super::common::ModelArgs;
 use crate::engine::{EngineConfig, PipelineBackend};
 use crate::pipeline::Pipeline;
-use crate::plan::{Frame, PlanParser};
+use crate::plan::Frame;
 use crate::server::{shutdown, Limits, Server, ServerConfig};
 
 #[derive(Debug, Args)]
@@ -25,9 +25,6 @@ pub struct ServeArgs {
     /// Coordinate frame the model writes trajectories in (x_forward_y_left or x_right_y_forward).
     #[arg(long, default_value = "x_forward_y_left")]
     pub trajectory_frame: Frame,
-    /// Seconds between the model's waypoints.
-    #[arg(long, default_value_t = 0.5)]
-    pub waypoint_spacing_s: f64,
     /// Requests that may wait for the model; more get 429.
     #[arg(long, default_value_t = 16)]
     pub queue_capacity: usize,
@@ -63,8 +60,6 @@ pub struct ServeArgs {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     init_tracing(args.log_json);
-    let parser = PlanParser::new(args.trajectory_frame, args.waypoint_spacing_s)
-        .map_err(|e| anyhow::anyhow!("--waypoint-spacing-s: {e}"))?;
     let config = ServerConfig {
         limits: Limits {
             max_body_bytes: args.max_body_bytes,
@@ -91,19 +86,15 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let device = args.model.device()?;
     let load_options = args.model.load_options()?;
     let model = args.model.model.clone();
+    let frame = args.trajectory_frame;
     let load = move || {
-        let pipeline = match &model {
+        let mut pipeline = match &model {
             Some(model) => Pipeline::load(model, &device, &load_options),
-            // TODO(lead): `None => Pipeline::demo()` once the built-in demo model lands.
-            None => {
-                return Err(
-                    "no --model given, and this build has no built-in demo model yet".to_string(),
-                )
-            }
-        };
-        pipeline
-            .map(|p| PipelineBackend::new(p, parser))
-            .map_err(|e| e.to_string())
+            None => Pipeline::demo(&device),
+        }
+        .map_err(|e| e.to_string())?;
+        pipeline.plan_frame = frame;
+        PipelineBackend::new(pipeline).map_err(|e| e.to_string())
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -114,6 +105,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         let listener = tokio::net::TcpListener::bind(&addr)
             .await
             .with_context(|| format!("cannot listen on {addr}"))?;
+        let addr = listener.local_addr().map_or(addr, |a| a.to_string());
         tracing::info!(%addr, "listening; loading the model");
         let server = Server::new(config, load);
         server

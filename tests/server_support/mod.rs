@@ -28,7 +28,7 @@ pub fn load_tiny_omni() -> Result<PipelineBackend, String> {
         &Default::default(),
     )
     .map_err(|e| e.to_string())?;
-    Ok(PipelineBackend::new(pipeline, PlanParser::default()))
+    PipelineBackend::new(pipeline).map_err(|e| e.to_string())
 }
 
 pub struct TestServer {
