@@ -82,3 +82,21 @@ async fn serve_starts_the_demo_model_and_exits_cleanly_on_sigterm() {
         "{rest:?}"
     );
 }
+
+#[test]
+fn serve_exits_with_the_reason_when_the_model_cannot_load() {
+    let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
+        .args([
+            "serve",
+            "--port",
+            "0",
+            "--model",
+            "/nonexistent/echovla-model",
+        ])
+        .output()
+        .expect("echovla runs");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("the model failed to load"), "{stderr}");
+    assert!(stderr.contains("/nonexistent/echovla-model"), "{stderr}");
+}

@@ -1,12 +1,13 @@
 //! `echovla serve`: the HTTP server on a checkpoint (or the built-in demo model).
 
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Args;
 
 use super::common::ModelArgs;
-use crate::engine::{EngineConfig, PipelineBackend};
+use crate::engine::{Engine, EngineConfig, EngineState, PipelineBackend};
 use crate::pipeline::Pipeline;
 use crate::plan::Frame;
 use crate::server::{shutdown, Limits, Server, ServerConfig};
@@ -108,11 +109,38 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         let addr = listener.local_addr().map_or(addr, |a| a.to_string());
         tracing::info!(%addr, "listening; loading the model");
         let server = Server::new(config, load);
-        server
-            .serve(listener, shutdown::signal())
-            .await
-            .context("server error")
+        let engine = server.engine().clone();
+        // A server whose model cannot load only ever answers 503: stop it, and say why.
+        let load_failure = Arc::new(Mutex::new(None));
+        let failure = load_failure.clone();
+        let stop = async move {
+            tokio::select! {
+                () = shutdown::signal() => {}
+                message = load_failed(&engine) => {
+                    *failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(message);
+                }
+            }
+        };
+        server.serve(listener, stop).await.context("server error")?;
+        let failure = load_failure
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take();
+        match failure {
+            Some(message) => anyhow::bail!("the model failed to load: {message}"),
+            None => Ok(()),
+        }
     })
+}
+
+/// Resolves with the error once the engine's model load has failed.
+async fn load_failed(engine: &Engine) -> String {
+    loop {
+        if let EngineState::Failed(message) = engine.state() {
+            return message;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 fn positive(flag: &str, v: f64) -> anyhow::Result<f64> {
