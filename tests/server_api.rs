@@ -345,6 +345,11 @@ async fn camera_and_voice_on_the_tiny_model() {
     let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{body}");
     let with_media = body["usage"]["prompt_tokens"].as_u64().unwrap_or(0);
+    let arousal = &body["plan"]["acoustic_arousal"]["arousal"];
+    assert!(
+        arousal.is_number(),
+        "the plan carries the command's acoustic arousal: {body}"
+    );
     assert!(
         with_media > text_only + 10,
         "image and audio placeholders: {with_media} vs {text_only}"
@@ -372,9 +377,11 @@ async fn camera_and_voice_on_the_tiny_model() {
     let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
     assert_eq!(status, 200, "{body}");
 
-    // The same media through the OpenAI route.
+    // The same media through the OpenAI route, with the driving system prompt /v1/plan uses.
     let chat = json!({
-        "messages": [{"role": "user", "content": [
+        "messages": [
+          {"role": "system", "content": echovla::pipeline::DRIVING_SYSTEM_PROMPT.trim_end()},
+          {"role": "user", "content": [
             {"type": "image_url", "image_url": {"url": format!("data:image/jpeg;base64,{}", B64.encode(&jpeg))}},
             {"type": "input_audio", "input_audio": {"data": B64.encode(&wav), "format": "wav"}},
             {"type": "text", "text": "go"}

@@ -1,14 +1,15 @@
 //! `echovla serve`: the HTTP server on a checkpoint (or the built-in demo model).
 
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Args;
 
 use super::common::ModelArgs;
-use crate::engine::{EngineConfig, PipelineBackend};
+use crate::engine::{Engine, EngineConfig, EngineState, PipelineBackend};
 use crate::pipeline::Pipeline;
-use crate::plan::{Frame, PlanParser};
+use crate::plan::Frame;
 use crate::server::{shutdown, Limits, Server, ServerConfig};
 
 #[derive(Debug, Args)]
@@ -25,9 +26,6 @@ pub struct ServeArgs {
     /// Coordinate frame the model writes trajectories in (x_forward_y_left or x_right_y_forward).
     #[arg(long, default_value = "x_forward_y_left")]
     pub trajectory_frame: Frame,
-    /// Seconds between the model's waypoints.
-    #[arg(long, default_value_t = 0.5)]
-    pub waypoint_spacing_s: f64,
     /// Requests that may wait for the model; more get 429.
     #[arg(long, default_value_t = 16)]
     pub queue_capacity: usize,
@@ -63,8 +61,6 @@ pub struct ServeArgs {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     init_tracing(args.log_json);
-    let parser = PlanParser::new(args.trajectory_frame, args.waypoint_spacing_s)
-        .map_err(|e| anyhow::anyhow!("--waypoint-spacing-s: {e}"))?;
     let config = ServerConfig {
         limits: Limits {
             max_body_bytes: args.max_body_bytes,
@@ -91,17 +87,18 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let device = args.model.device()?;
     let load_options = args.model.load_options()?;
     let model = args.model.model.clone();
+    let frame = args.trajectory_frame;
     let load = move || {
-        let pipeline = match &model {
+        let mut pipeline = match &model {
             Some(model) => Pipeline::load(model, &device, &load_options),
             None => {
                 tracing::warn!("{}", crate::pipeline::DEMO_NOTICE);
                 Pipeline::demo(&device)
             }
-        };
-        pipeline
-            .map(|p| PipelineBackend::new(p, parser))
-            .map_err(|e| e.to_string())
+        }
+        .map_err(|e| e.to_string())?;
+        pipeline.plan_frame = frame;
+        PipelineBackend::new(pipeline).map_err(|e| e.to_string())
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -112,13 +109,41 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         let listener = tokio::net::TcpListener::bind(&addr)
             .await
             .with_context(|| format!("cannot listen on {addr}"))?;
+        let addr = listener.local_addr().map_or(addr, |a| a.to_string());
         tracing::info!(%addr, "listening; loading the model");
         let server = Server::new(config, load);
-        server
-            .serve(listener, shutdown::signal())
-            .await
-            .context("server error")
+        let engine = server.engine().clone();
+        // A server whose model cannot load only ever answers 503: stop it, and say why.
+        let load_failure = Arc::new(Mutex::new(None));
+        let failure = load_failure.clone();
+        let stop = async move {
+            tokio::select! {
+                () = shutdown::signal() => {}
+                message = load_failed(&engine) => {
+                    *failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(message);
+                }
+            }
+        };
+        server.serve(listener, stop).await.context("server error")?;
+        let failure = load_failure
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take();
+        match failure {
+            Some(message) => anyhow::bail!("the model failed to load: {message}"),
+            None => Ok(()),
+        }
     })
+}
+
+/// Resolves with the error once the engine's model load has failed.
+async fn load_failed(engine: &Engine) -> String {
+    loop {
+        if let EngineState::Failed(message) = engine.state() {
+            return message;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 fn positive(flag: &str, v: f64) -> anyhow::Result<f64> {

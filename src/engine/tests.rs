@@ -111,6 +111,18 @@ fn chat(prompt: &str) -> Submission {
     }
 }
 
+/// The series' value once it reaches `want`, or its last value after two seconds.
+async fn eventually(s: &Setup, series: &str, want: f64) -> f64 {
+    let until = Instant::now() + Duration::from_secs(2);
+    loop {
+        let v = metric(&s.prometheus.render(), series);
+        if v >= want || Instant::now() > until {
+            return v;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
 fn metric(text: &str, series: &str) -> f64 {
     text.lines()
         .find_map(|l| l.strip_prefix(series)?.trim().parse().ok())
@@ -240,12 +252,12 @@ async fn a_deadline_stops_a_running_job() {
         matches!(result, Err(EngineError::DeadlineExceeded)),
         "{result:?}"
     );
-    assert!(s.produced.load(Ordering::SeqCst) < 200);
-    let text = s.prometheus.render();
+    // The handle answers at the deadline; the worker stops at its next token and records why.
     assert_eq!(
-        metric(&text, "echovla_cancellations_total{reason=\"deadline\"}"),
+        eventually(&s, "echovla_cancellations_total{reason=\"deadline\"}", 1.0).await,
         1.0
     );
+    assert!(s.produced.load(Ordering::SeqCst) < 200);
 }
 
 #[tokio::test]
@@ -275,9 +287,8 @@ async fn a_deadline_answers_on_time_while_queued() {
         .finish()
         .await;
     assert!(next.is_ok());
-    let text = s.prometheus.render();
     assert_eq!(
-        metric(&text, "echovla_cancellations_total{reason=\"deadline\"}"),
+        eventually(&s, "echovla_cancellations_total{reason=\"deadline\"}", 1.0).await,
         1.0
     );
     assert!(s.produced.load(Ordering::SeqCst) < 200);

@@ -19,7 +19,7 @@ use serde::Serialize;
 pub use demo::{DEMO_MODEL_NAME, DEMO_NOTICE};
 pub use error::PipelineError;
 pub use media::{MediaLimits, Processors};
-pub use plan::{PlanOutput, DRIVING_SYSTEM_PROMPT, DRIVING_USER_PROMPT};
+pub use plan::{PlanOutput, DRIVING_SYSTEM_PROMPT, DRIVING_USER_PROMPT, WAYPOINT_SPACING_S};
 pub use timings::Timings;
 
 use crate::dump::Dump;
