@@ -55,6 +55,40 @@ pub fn parse_device(s: &str) -> anyhow::Result<Device> {
     }
 }
 
+/// Pixel budgets after resizing (the processor config's when absent).
+#[derive(Debug, Clone, Args)]
+pub struct PixelArgs {
+    /// Image detail: fewest pixels after resizing.
+    #[arg(long)]
+    pub min_pixels: Option<usize>,
+    /// Image detail: most pixels after resizing (fewer tokens, lower latency).
+    #[arg(long)]
+    pub max_pixels: Option<usize>,
+    /// Video frame detail: fewest pixels per frame after resizing.
+    #[arg(long)]
+    pub video_min_pixels: Option<usize>,
+    /// Video frame detail: most pixels per frame after resizing.
+    #[arg(long)]
+    pub video_max_pixels: Option<usize>,
+}
+
+impl PixelArgs {
+    /// Request options with these budgets and `generate`.
+    pub fn options(
+        &self,
+        generate: crate::pipeline::GenerateOptions,
+    ) -> crate::pipeline::request::RequestOptions {
+        crate::pipeline::request::RequestOptions {
+            generate,
+            min_pixels: self.min_pixels,
+            max_pixels: self.max_pixels,
+            video_min_pixels: self.video_min_pixels,
+            video_max_pixels: self.video_max_pixels,
+            ..Default::default()
+        }
+    }
+}
+
 /// Sampling flags.
 #[derive(Debug, Clone, Args)]
 pub struct SamplingArgs {

@@ -7,9 +7,9 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use super::common::{load_pipeline, ModelArgs, SamplingArgs};
+use super::common::{load_pipeline, ModelArgs, PixelArgs, SamplingArgs};
 use crate::dump::Dump;
-use crate::pipeline::request::{read_conversation_media, RequestOptions};
+use crate::pipeline::request::read_conversation_media;
 use crate::pipeline::GenerateOutput;
 use crate::prompt::conversation::{Message, Part};
 use crate::prompt::conversation_file::{self, MediaSource};
@@ -34,16 +34,8 @@ pub struct GenerateArgs {
     /// Interleave each video's `audio_track` with its frames (audio-in-video).
     #[arg(long, requires = "conversation")]
     pub use_audio_in_video: bool,
-    /// Image detail: pixel budget after resizing (the processor config's when absent).
-    #[arg(long)]
-    pub min_pixels: Option<usize>,
-    #[arg(long)]
-    pub max_pixels: Option<usize>,
-    /// Video frame detail: pixel budget per frame after resizing.
-    #[arg(long)]
-    pub video_min_pixels: Option<usize>,
-    #[arg(long)]
-    pub video_max_pixels: Option<usize>,
+    #[command(flatten)]
+    pub pixels: PixelArgs,
     #[command(flatten)]
     pub sampling: SamplingArgs,
     /// Print one JSON object instead of streaming text.
@@ -56,14 +48,7 @@ pub struct GenerateArgs {
 
 pub fn run(args: GenerateArgs) -> anyhow::Result<()> {
     let pipeline = load_pipeline(&args.model)?;
-    let opts = RequestOptions {
-        generate: args.sampling.options(256)?,
-        min_pixels: args.min_pixels,
-        max_pixels: args.max_pixels,
-        video_min_pixels: args.video_min_pixels,
-        video_max_pixels: args.video_max_pixels,
-        ..Default::default()
-    };
+    let opts = args.pixels.options(args.sampling.options(256)?);
     let mut dump = args.dump.as_ref().map(|_| Dump::new());
     let stream = !args.json;
     let on_text = |delta: &str| {

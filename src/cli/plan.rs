@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use super::common::{load_pipeline, read_media, ModelArgs, SamplingArgs};
+use super::common::{load_pipeline, read_media, ModelArgs, PixelArgs, SamplingArgs};
 use crate::dump::Dump;
 use crate::pipeline::request::{AudioInput, PlanRequest, RequestOptions};
 use crate::pipeline::PlanOutput;
@@ -42,11 +42,8 @@ pub struct PlanArgs {
     /// demo model; `none` turns it off.
     #[arg(long, value_parser = ["cot", "none"])]
     pub constrain: Option<String>,
-    /// Image detail: pixel budget after resizing.
-    #[arg(long)]
-    pub min_pixels: Option<usize>,
-    #[arg(long)]
-    pub max_pixels: Option<usize>,
+    #[command(flatten)]
+    pub pixels: PixelArgs,
     #[command(flatten)]
     pub sampling: SamplingArgs,
     /// Print one JSON object (text, plan, usage, timings) instead of streaming.
@@ -93,11 +90,8 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         system: args.system.clone(),
         order: args.order.clone(),
         options: RequestOptions {
-            generate: args.sampling.options(512)?,
             constrain_cot,
-            min_pixels: args.min_pixels,
-            max_pixels: args.max_pixels,
-            ..Default::default()
+            ..args.pixels.options(args.sampling.options(512)?)
         },
     };
     let mut dump = args.dump.as_ref().map(|_| Dump::new());
