@@ -242,7 +242,7 @@ components:
         repetition_penalty: { type: number, exclusiveMinimum: 0 }
         seed: { type: integer, minimum: 0 }
         ignore_eos: { type: boolean }
-        constrain_cot: { type: boolean, description: Enforce the canonical chain-of-thought format. }
+        constrain_cot: { type: boolean, description: "Enforce the canonical chain-of-thought format (default: on for the demo model, off otherwise)." }
         min_pixels: { type: integer, minimum: 1 }
         max_pixels: { type: integer, minimum: 1 }
         video_min_pixels: { type: integer, minimum: 1 }

@@ -92,7 +92,7 @@ fn constrained_output_always_parses() {
                         ..SamplingParams::greedy()
                     },
                 },
-                constrain_cot: true,
+                constrain_cot: Some(true),
                 ..Default::default()
             },
             ..Default::default()
@@ -129,7 +129,7 @@ fn unconstrained_random_output_does_not_parse() {
                     ..SamplingParams::greedy()
                 },
             },
-            constrain_cot: false,
+            constrain_cot: Some(false),
             ..Default::default()
         },
         ..Default::default()

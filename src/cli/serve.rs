@@ -43,7 +43,7 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 1024)]
     pub max_new_tokens: usize,
     /// max_new_tokens of requests that name none.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 512)]
     pub default_max_new_tokens: usize,
     /// Longest text of one request (prompts, messages), in bytes.
     #[arg(long, default_value_t = 64 * 1024)]
@@ -91,7 +91,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let load = move || {
         let mut pipeline = match &model {
             Some(model) => Pipeline::load(model, &device, &load_options),
-            None => Pipeline::demo(&device),
+            None => {
+                tracing::warn!("{}", crate::pipeline::DEMO_NOTICE);
+                Pipeline::demo(&device)
+            }
         }
         .map_err(|e| e.to_string())?;
         pipeline.plan_frame = frame;

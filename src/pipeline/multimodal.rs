@@ -95,7 +95,7 @@ impl Pipeline {
         self.decode(
             prefilled,
             &opts.generate,
-            opts.constrain_cot,
+            opts.constrain_cot.unwrap_or(self.is_demo()),
             dump,
             &mut on_text,
         )

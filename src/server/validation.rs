@@ -87,7 +87,7 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
                 ignore_eos: opts.ignore_eos.unwrap_or(false),
                 sampling,
             },
-            constrain_cot: opts.constrain_cot.unwrap_or(false),
+            constrain_cot: opts.constrain_cot,
             min_pixels: opts.min_pixels,
             max_pixels: opts.max_pixels,
             video_min_pixels: opts.video_min_pixels,
