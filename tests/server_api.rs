@@ -403,3 +403,49 @@ async fn camera_and_voice_on_the_tiny_model() {
     );
     server.stop().await;
 }
+
+#[tokio::test]
+async fn constrained_decoding_yields_a_parsed_plan() {
+    let spec = Spec::load();
+    let server = TestServer::tiny(ServerConfig::default()).await;
+    let body =
+        json!({"prompt": "Turn left.", "options": {"constrain_cot": true, "max_new_tokens": 400}});
+    let r = client()
+        .post(server.url("/v1/plan"))
+        .json(&body)
+        .send()
+        .await
+        .expect("POST");
+    let (status, plan) = checked_json(&spec, "/v1/plan", "post", r).await;
+    assert_eq!(status, 200, "{plan}");
+    let waypoints = plan["plan"]["waypoints"].as_array().expect("waypoints");
+    assert_eq!(waypoints.len(), 6, "{plan}");
+    assert_eq!(waypoints[5]["t"], 3.0);
+    assert!(plan["plan"].get("error").is_none(), "{plan}");
+    assert!(plan["plan"]["emotion"].is_string(), "{plan}");
+
+    let chat = json!({
+        "messages": [{"role": "user", "content": "Turn left."}],
+        "max_tokens": 400,
+        "constrain_cot": true,
+        "stream": true
+    });
+    let r = client()
+        .post(server.url("/v1/chat/completions"))
+        .json(&chat)
+        .send()
+        .await
+        .expect("POST");
+    let events = parse_sse(&r.text().await.expect("stream"));
+    spec.validate_sse("/v1/chat/completions", "post", &events);
+    let last_chunk: Value = events
+        .iter()
+        .rev()
+        .find_map(|e| serde_json::from_str::<Value>(&e.data).ok())
+        .expect("a JSON chunk");
+    let waypoints = last_chunk["plan"]["waypoints"]
+        .as_array()
+        .expect("waypoints on the last chunk");
+    assert_eq!(waypoints.len(), 6, "{last_chunk}");
+    server.stop().await;
+}
