@@ -16,7 +16,6 @@ use echovla::config::ModelConfig;
 use echovla::engine::PipelineBackend;
 use echovla::pipeline::session::ClampPolicy;
 use echovla::pipeline::{Pipeline, Processors};
-use echovla::plan::PlanParser;
 use echovla::prompt::tokenizer::Tokenizer;
 use echovla::server::ws::WsLimits;
 use echovla::server::{Server, ServerConfig};
@@ -74,7 +73,7 @@ fn load_mid() -> Result<PipelineBackend, String> {
         &Device::Cpu,
     )
     .map_err(|e| e.to_string())?;
-    Ok(PipelineBackend::new(pipeline, PlanParser::default()))
+    PipelineBackend::new(pipeline).map_err(|e| e.to_string())
 }
 
 /// A 448×252 camera frame (16:9; 144 image tokens).

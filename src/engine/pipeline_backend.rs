@@ -1,11 +1,13 @@
-//! The real backend: a loaded [`Pipeline`] plus the plan parser configured for its output format.
+//! The real backend: a loaded [`Pipeline`]. Plan tasks go through [`Pipeline::plan`] (driving
+//! prompts, acoustic arousal); chat tasks through [`Pipeline::run`], their text parsed as a plan with
+//! the same frame and spacing.
 
 use std::ops::ControlFlow;
 
 use super::backend::Backend;
 use super::task::{Completion, Task};
 use crate::pipeline::session::{SessionJob, StepReport};
-use crate::pipeline::{Pipeline, PipelineError};
+use crate::pipeline::{Pipeline, PipelineError, WAYPOINT_SPACING_S};
 use crate::plan::PlanParser;
 
 pub struct PipelineBackend {
@@ -14,10 +16,10 @@ pub struct PipelineBackend {
 }
 
 impl PipelineBackend {
-    pub fn new(mut pipeline: Pipeline, parser: PlanParser) -> Self {
-        // Plans from `Pipeline::plan` (plan requests, sessions) read trajectories in the same frame.
-        pipeline.plan_frame = parser.frame();
-        Self { pipeline, parser }
+    pub fn new(pipeline: Pipeline) -> Result<Self, PipelineError> {
+        let parser = PlanParser::new(pipeline.plan_frame, WAYPOINT_SPACING_S)
+            .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
+        Ok(Self { pipeline, parser })
     }
 }
 
@@ -31,30 +33,27 @@ impl Backend for PipelineBackend {
         task: &Task,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<Completion, PipelineError> {
-        let (conversation, options) = match task {
+        match task {
+            Task::Plan(req) => {
+                let out = self.pipeline.plan(req, on_text)?;
+                Ok(Completion {
+                    generation: out.generation,
+                    plan: out.plan,
+                })
+            }
             Task::Chat {
                 conversation,
                 options,
-            } => (conversation, options),
-            // The driving prompt, plan parsing and acoustic arousal of `Pipeline::plan`, which
-            // streamed sessions (`pipeline::session`) share.
-            Task::Plan(req) => {
-                let out = self.pipeline.plan(req, on_text)?;
-                return Ok(Completion {
-                    generation: out.generation,
-                    plan: out.plan,
-                });
+            } => {
+                let generation = self.pipeline.run(conversation, options, None, on_text)?;
+                let plan = self.parser.parse(&generation.text);
+                Ok(Completion { generation, plan })
             }
-            Task::Session(job) => {
-                return Err(PipelineError::InvalidRequest(format!(
-                    "session step {} sent as a request",
-                    job.step.name()
-                )))
-            }
-        };
-        let generation = self.pipeline.run(conversation, options, None, on_text)?;
-        let plan = self.parser.parse(&generation.text);
-        Ok(Completion { generation, plan })
+            Task::Session(job) => Err(PipelineError::InvalidRequest(format!(
+                "session step {} sent as a request",
+                job.step.name()
+            ))),
+        }
     }
 
     fn session(

@@ -40,7 +40,8 @@ pub enum Event {
     Started,
     /// A text delta.
     Token(String),
-    Done(Result<Completion, EngineError>),
+    /// Boxed: a completion is large next to a token.
+    Done(Box<Result<Completion, EngineError>>),
     /// The end of a [`Task::Session`] step (instead of `Done`).
     StepDone(Result<StepReport, EngineError>),
 }
@@ -85,12 +86,14 @@ impl Job {
 }
 
 /// The caller's side of a submitted job. Dropping it cancels the job (the worker notices the closed
-/// channel at its next token).
+/// channel at its next token). The deadline is enforced here too, so that a job still waiting in the
+/// queue (or in a long prefill) answers on time.
 #[derive(Debug)]
 pub struct JobHandle {
     pub id: String,
     events: mpsc::UnboundedReceiver<Event>,
     cancel: CancelToken,
+    deadline: Option<Instant>,
     finished: bool,
 }
 
@@ -99,11 +102,13 @@ impl JobHandle {
         id: String,
         events: mpsc::UnboundedReceiver<Event>,
         cancel: CancelToken,
+        deadline: Option<Instant>,
     ) -> Self {
         Self {
             id,
             events,
             cancel,
+            deadline,
             finished: false,
         }
     }
@@ -113,10 +118,19 @@ impl JobHandle {
         if self.finished {
             return None;
         }
-        let event = match self.events.recv().await {
-            Some(event) => event,
+        let received = match self.deadline {
+            Some(deadline) => tokio::time::timeout_at(deadline.into(), self.events.recv()).await,
+            None => Ok(self.events.recv().await),
+        };
+        let event = match received {
+            Ok(Some(event)) => event,
             // The worker dropped the job without a `Done`: only possible if the worker thread died.
-            None => Event::Done(Err(EngineError::WorkerGone)),
+            Ok(None) => Event::Done(Box::new(Err(EngineError::WorkerGone))),
+            Err(_elapsed) => {
+                // The worker sees the reason when it reaches the job, and records it.
+                self.cancel.cancel(CancelReason::Deadline);
+                Event::Done(Box::new(Err(EngineError::DeadlineExceeded)))
+            }
         };
         if matches!(event, Event::Done(_) | Event::StepDone(_)) {
             self.finished = true;
@@ -128,7 +142,7 @@ impl JobHandle {
     pub async fn finish(mut self) -> Result<Completion, EngineError> {
         while let Some(event) = self.next().await {
             if let Event::Done(result) = event {
-                return result;
+                return *result;
             }
         }
         Err(EngineError::WorkerGone)

@@ -111,6 +111,18 @@ fn chat(prompt: &str) -> Submission {
     }
 }
 
+/// The series' value once it reaches `want`, or its last value after two seconds.
+async fn eventually(s: &Setup, series: &str, want: f64) -> f64 {
+    let until = Instant::now() + Duration::from_secs(2);
+    loop {
+        let v = metric(&s.prometheus.render(), series);
+        if v >= want || Instant::now() > until {
+            return v;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
 fn metric(text: &str, series: &str) -> f64 {
     text.lines()
         .find_map(|l| l.strip_prefix(series)?.trim().parse().ok())
@@ -127,7 +139,7 @@ async fn streams_tokens_then_the_completion() {
         match job.next().await {
             Some(Event::Token(t)) => deltas.push(t),
             Some(Event::Started) => {}
-            Some(Event::Done(result)) => break result.expect("completes"),
+            Some(Event::Done(result)) => break (*result).expect("completes"),
             Some(Event::StepDone(_)) | None => panic!("stream ended without Done"),
         }
     };
@@ -240,12 +252,46 @@ async fn a_deadline_stops_a_running_job() {
         matches!(result, Err(EngineError::DeadlineExceeded)),
         "{result:?}"
     );
-    assert!(s.produced.load(Ordering::SeqCst) < 200);
-    let text = s.prometheus.render();
+    // The handle answers at the deadline; the worker stops at its next token and records why.
     assert_eq!(
-        metric(&text, "echovla_cancellations_total{reason=\"deadline\"}"),
+        eventually(&s, "echovla_cancellations_total{reason=\"deadline\"}", 1.0).await,
         1.0
     );
+    assert!(s.produced.load(Ordering::SeqCst) < 200);
+}
+
+#[tokio::test]
+async fn a_deadline_answers_on_time_while_queued() {
+    let s = setup(4, 1000, 2);
+    let mut running = s.engine.submit(chat("long")).expect("admitted");
+    assert!(matches!(running.next().await, Some(Event::Started)));
+    let mut queued = chat("queued");
+    queued.deadline = Some(Instant::now() + Duration::from_millis(50));
+    let started = Instant::now();
+    let result = s.engine.submit(queued).expect("admitted").finish().await;
+    assert!(
+        matches!(result, Err(EngineError::DeadlineExceeded)),
+        "{result:?}"
+    );
+    assert!(
+        started.elapsed() < Duration::from_millis(1000),
+        "{:?}",
+        started.elapsed()
+    );
+    drop(running);
+    // The worker skips the expired job without running it and records why.
+    let next = s
+        .engine
+        .submit(chat("short"))
+        .expect("admitted")
+        .finish()
+        .await;
+    assert!(next.is_ok());
+    assert_eq!(
+        eventually(&s, "echovla_cancellations_total{reason=\"deadline\"}", 1.0).await,
+        1.0
+    );
+    assert!(s.produced.load(Ordering::SeqCst) < 200);
 }
 
 #[tokio::test]

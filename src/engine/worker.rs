@@ -90,7 +90,7 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
             }
             None => Ok(output),
         },
-        Ok(Err(e)) => Err(EngineError::Backend(e)),
+        Ok(Err(e)) => Err(EngineError::from(e)),
         Err(payload) => {
             let message = panic_message(&*payload);
             tracing::error!(panic = %message, "a request panicked in the model worker; contained");
@@ -155,10 +155,10 @@ fn finish(shared: &Shared, job: &Job, result: Result<Output, EngineError>, start
         Err(e) => tracing::info!(error = %e, "failed"),
     }
     let event = match (result, &job.task) {
-        (Ok(Output::Completion(c)), _) => Event::Done(Ok(*c)),
+        (Ok(Output::Completion(c)), _) => Event::Done(Box::new(Ok(*c))),
         (Ok(Output::Step(report)), _) => Event::StepDone(Ok(report)),
         (Err(e), Task::Session(_)) => Event::StepDone(Err(e)),
-        (Err(e), _) => Event::Done(Err(e)),
+        (Err(e), _) => Event::Done(Box::new(Err(e))),
     };
     // The caller may be gone already; nothing to do then.
     let _ = job.events.send(event);

@@ -50,8 +50,9 @@ pub type Conversation = Vec<Message<MediaInput>>;
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct RequestOptions {
     pub generate: GenerateOptions,
-    /// Enforce the canonical CoT format on the token stream.
-    pub constrain_cot: bool,
+    /// Enforce the canonical CoT format on the token stream; `None`: the model's default (on for the
+    /// random-weight demo model, whose unconstrained text is noise; off otherwise).
+    pub constrain_cot: Option<bool>,
     /// Image detail overrides (pixels after resizing).
     pub min_pixels: Option<usize>,
     pub max_pixels: Option<usize>,

@@ -438,7 +438,7 @@ impl DrivingSession {
         let generation = p.decode(
             prefilled,
             &spec.options.generate,
-            spec.options.constrain_cot,
+            spec.options.constrain_cot.unwrap_or(p.is_demo()),
             None,
             on_text,
         )?;

@@ -30,7 +30,7 @@ impl Default for Limits {
             max_image_pixels: 4096 * 4096,
             max_frames: 16,
             max_new_tokens: 1024,
-            default_max_new_tokens: 256,
+            default_max_new_tokens: 512,
             max_text_bytes: 64 * 1024,
             request_timeout: Duration::from_secs(300),
         }

@@ -87,7 +87,7 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
                 ignore_eos: opts.ignore_eos.unwrap_or(false),
                 sampling,
             },
-            constrain_cot: opts.constrain_cot.unwrap_or(false),
+            constrain_cot: opts.constrain_cot,
             min_pixels: opts.min_pixels,
             max_pixels: opts.max_pixels,
             video_min_pixels: opts.video_min_pixels,
@@ -101,7 +101,9 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
 fn check_pixel_bounds(prefix: &str, lo: Option<usize>, hi: Option<usize>) -> Result<(), ApiError> {
     for (name, v) in [("min_pixels", lo), ("max_pixels", hi)] {
         if v == Some(0) {
-            return Err(ApiError::unprocessable(format!("{prefix}{name} must be > 0")));
+            return Err(ApiError::unprocessable(format!(
+                "{prefix}{name} must be > 0"
+            )));
         }
     }
     if let (Some(lo), Some(hi)) = (lo, hi) {

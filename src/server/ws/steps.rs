@@ -56,7 +56,9 @@ pub struct Steps {
 fn enqueue(waiting: &mut VecDeque<Step>, step: Step) {
     if let Some(last) = waiting.back_mut() {
         match (&mut last.step, &step.step) {
-            (SessionStep::Audio(samples), SessionStep::Audio(more)) if last.command == step.command => {
+            (SessionStep::Audio(samples), SessionStep::Audio(more))
+                if last.command == step.command =>
+            {
                 samples.extend_from_slice(more);
                 return;
             }
@@ -222,13 +224,20 @@ mod tests {
         enqueue(&mut q, step(prefix(1), None));
         enqueue(&mut q, step(prefix(2), None));
         assert_eq!(q.len(), 1);
-        assert_eq!(q[0].step, prefix(2), "the newer frame's prefix replaces the waiting one");
+        assert_eq!(
+            q[0].step,
+            prefix(2),
+            "the newer frame's prefix replaces the waiting one"
+        );
         enqueue(&mut q, step(SessionStep::Audio(vec![1.0, 2.0]), Some("a")));
         enqueue(&mut q, step(SessionStep::Audio(vec![3.0]), Some("a")));
         enqueue(&mut q, step(SessionStep::Audio(vec![4.0]), Some("b")));
         enqueue(&mut q, step(SessionStep::End, Some("b")));
         enqueue(&mut q, step(SessionStep::Audio(vec![5.0]), Some("b")));
-        let steps: Vec<_> = q.iter().map(|s| (s.step.clone(), s.command.clone())).collect();
+        let steps: Vec<_> = q
+            .iter()
+            .map(|s| (s.step.clone(), s.command.clone()))
+            .collect();
         assert_eq!(
             steps,
             vec![
