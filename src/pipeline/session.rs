@@ -13,9 +13,11 @@
 //!    re-prefilled (so the result never depends on the check passing).
 //!
 //! The log-mel floor (whole-clip max − 8) is the one non-causal step: under [`ClampPolicy::Exact`] the
-//! chunks it made stale are re-encoded at the end and the cache is truncated back to their first row
-//! and re-prefilled from there; under [`ClampPolicy::Running`] they are kept (no extra work, embeddings
-//! differ from the one-shot path where the floor moved). [`SessionStats`] reports which happened.
+//! chunks it made stale are re-encoded as soon as the running maximum rises (while the user still
+//! speaks; a rise in the last frames is caught at the end), and the cache is truncated back to their
+//! first row and re-prefilled from there; under [`ClampPolicy::Running`] they are kept (no extra work,
+//! embeddings differ from the one-shot path where the floor moved). [`SessionStats`] reports which
+//! happened.
 
 mod job;
 mod rows;
