@@ -326,7 +326,7 @@ components:
         y: { type: number, description: Metres. }
     FeatureRange:
       type: object
-      description: The range a feature is normalised over.
+      description: The range a feature is normalised over (its value at `lo` maps to 0, at `hi` to 1).
       required: [lo, hi]
       properties:
         lo: { type: number }

@@ -6,6 +6,7 @@ use std::ops::ControlFlow;
 
 use super::backend::Backend;
 use super::task::{Completion, Task};
+use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::{Pipeline, PipelineError, WAYPOINT_SPACING_S};
 use crate::plan::PlanParser;
 
@@ -48,6 +49,18 @@ impl Backend for PipelineBackend {
                 let plan = self.parser.parse(&generation.text);
                 Ok(Completion { generation, plan })
             }
+            Task::Session(job) => Err(PipelineError::InvalidRequest(format!(
+                "session step {} sent as a request",
+                job.step.name()
+            ))),
         }
+    }
+
+    fn session(
+        &mut self,
+        job: &SessionJob,
+        on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<StepReport, PipelineError> {
+        job.run(&self.pipeline, on_text)
     }
 }

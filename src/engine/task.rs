@@ -8,6 +8,7 @@ use tokio::sync::mpsc;
 use super::cancel::{CancelReason, CancelToken};
 use super::error::EngineError;
 use crate::pipeline::request::{Conversation, PlanRequest, RequestOptions};
+use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::GenerateOutput;
 use crate::plan::Plan;
 
@@ -21,6 +22,8 @@ pub enum Task {
     },
     /// A driving request: camera, spoken command, optional text.
     Plan(Box<PlanRequest>),
+    /// One step of a streaming driving session (the WebSocket route); ends in `StepDone`.
+    Session(SessionJob),
 }
 
 /// A finished generation and the plan parsed from its text.
@@ -39,6 +42,8 @@ pub enum Event {
     Token(String),
     /// Boxed: a completion is large next to a token.
     Done(Box<Result<Completion, EngineError>>),
+    /// The end of a [`Task::Session`] step (instead of `Done`).
+    StepDone(Result<StepReport, EngineError>),
 }
 
 /// A task as submitted.
@@ -108,7 +113,7 @@ impl JobHandle {
         }
     }
 
-    /// The next event; `None` after `Done`.
+    /// The next event; `None` after `Done` (or `StepDone`).
     pub async fn next(&mut self) -> Option<Event> {
         if self.finished {
             return None;
@@ -127,7 +132,7 @@ impl JobHandle {
                 Event::Done(Box::new(Err(EngineError::DeadlineExceeded)))
             }
         };
-        if matches!(event, Event::Done(_)) {
+        if matches!(event, Event::Done(_) | Event::StepDone(_)) {
             self.finished = true;
         }
         Some(event)

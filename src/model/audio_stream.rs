@@ -67,6 +67,8 @@ pub struct StreamOutput {
     /// The whole clip's features (identical to `LogMelSpectrogram::features` on the same samples).
     pub features: Features,
     pub stats: StreamStats,
+    /// Indices of the early chunks the final maximum made stale (re-encoded under `Exact`).
+    pub stale_chunks: Vec<usize>,
 }
 
 struct EncodedChunk {
@@ -120,6 +122,12 @@ impl StreamingAudioEncoder {
         self.chunks.len()
     }
 
+    /// Layer outputs of encoded chunk `k` before pooling, `[rows_after_conv, d_model]`: what a caller
+    /// that consumes chunks as they complete projects (`AudioEncoder::project`).
+    pub fn chunk_hidden(&self, k: usize) -> Option<&Tensor> {
+        self.chunks.get(k).map(|c| &c.hidden)
+    }
+
     /// Adds mono samples at the input rate; encodes the chunks they complete. Returns how many.
     pub fn push(&mut self, input: &[f32]) -> Result<usize, StreamError> {
         let limit = self.mel.config().n_samples();
@@ -148,6 +156,24 @@ impl StreamingAudioEncoder {
         Ok(self.chunks.len() - before)
     }
 
+    /// Re-encodes the early chunks that the running maximum has made stale so far (what `finish`
+    /// does under [`ClampPolicy::Exact`] with the final maximum) and returns their indices, so that
+    /// a caller can redo the work that depends on them while the audio still arrives. A chunk
+    /// refreshed now is stale at `finish` only if the maximum rises again.
+    pub fn refresh_stale(&mut self) -> Result<Vec<usize>, StreamError> {
+        let (log_max, floor) = (self.running_max, self.running_max - 8.0);
+        let cl = self.encoder.chunk_frames();
+        let mut refreshed = Vec::new();
+        for k in 0..self.chunks.len() {
+            let c = &self.chunks[k];
+            if c.log_max < log_max && c.raw_min < floor {
+                self.chunks[k] = self.encode(k * cl..(k + 1) * cl, log_max)?;
+                refreshed.push(k);
+            }
+        }
+        Ok(refreshed)
+    }
+
     /// Ends the clip: flushes the resampler, encodes the rest, pools and projects.
     pub fn finish(mut self) -> Result<StreamOutput, StreamError> {
         let mut tail = Vec::new();
@@ -167,9 +193,11 @@ impl StreamingAudioEncoder {
         };
         let cl = self.encoder.chunk_frames();
         let floor = log_max - 8.0;
+        let mut stale_chunks = Vec::new();
         for k in 0..self.chunks.len() {
             let c = &self.chunks[k];
             if c.log_max < log_max && c.raw_min < floor {
+                stale_chunks.push(k);
                 stats.chunks_stale += 1;
                 stats.max_shortfall = stats.max_shortfall.max(log_max - c.log_max);
                 if self.policy == ClampPolicy::Exact {
@@ -194,6 +222,7 @@ impl StreamingAudioEncoder {
             embeds,
             features,
             stats,
+            stale_chunks,
         })
     }
 
