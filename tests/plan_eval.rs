@@ -8,7 +8,7 @@
 //! certain collision at t = 2.5 s that the mask removes.
 
 use echovla::plan::eval::{
-    evaluate, markdown_table, read_jsonl, Convention, GroundTruth, Prediction,
+    evaluate, markdown_table, read_jsonl, CollisionProtocol, Convention, GroundTruth, Prediction,
 };
 
 const GT: &str = r#"{"token": "A", "trajectory": [[1,0],[2,0],[3,0],[4,0],[5,0],[6,0]], "objects": [[], [{"x": 3.0, "y": 0.5, "length": 4.0, "width": 2.0, "yaw": 0.0}], [], [{"x": 4.4, "y": 1.935, "length": 4.0, "width": 2.0, "yaw": 0.0}], [], [{"x": 10.4, "y": 0.0, "length": 2.0, "width": 2.0, "yaw": 0.7853981633974483}]]}
@@ -27,6 +27,13 @@ const PRED: &str = r#"{"token": "A", "trajectory": [[1,0],[2.3,0],[3,0],[4.4,0],
 "#;
 
 fn run(convention: Convention) -> echovla::plan::eval::EvalReport {
+    run_with(convention, CollisionProtocol::Box)
+}
+
+fn run_with(
+    convention: Convention,
+    protocol: CollisionProtocol,
+) -> echovla::plan::eval::EvalReport {
     let (gts, mut problems) = read_jsonl::<GroundTruth>(GT, "gt.jsonl");
     let (preds, pred_problems) = read_jsonl::<Prediction>(PRED, "pred.jsonl");
     problems.extend(pred_problems);
@@ -34,6 +41,7 @@ fn run(convention: Convention) -> echovla::plan::eval::EvalReport {
         &preds,
         &gts,
         convention,
+        protocol,
         ("pred.jsonl", "gt.jsonl"),
         problems,
     )
@@ -116,7 +124,14 @@ fn unmasked_collision_counts_and_missing_objects_are_left_out() {
     );
     let (gts, _) = read_jsonl::<GroundTruth>(&gt, "gt.jsonl");
     let (preds, _) = read_jsonl::<Prediction>(&pred, "pred.jsonl");
-    let r = evaluate(&preds, &gts, Convention::Stp3, ("p", "g"), Vec::new());
+    let r = evaluate(
+        &preds,
+        &gts,
+        Convention::Stp3,
+        CollisionProtocol::Box,
+        ("p", "g"),
+        Vec::new(),
+    );
     assert_eq!((r.samples, r.collision_samples), (3, 2));
     // Collision % per waypoint: 0 50 0 0 50 50.
     close(r.collision.s3, 150.0 / 6.0);
@@ -145,9 +160,42 @@ fn report_json_and_table() {
 
 #[test]
 fn nothing_to_score_gives_empty_figures() {
-    let r = evaluate(&[], &[], Convention::Uniad, ("p", "g"), Vec::new());
+    let r = evaluate(
+        &[],
+        &[],
+        Convention::Uniad,
+        CollisionProtocol::Box,
+        ("p", "g"),
+        Vec::new(),
+    );
     assert_eq!(r.samples, 0);
     assert_eq!(r.l2.s1, None);
     assert_eq!(r.collision.avg, None);
     assert!(markdown_table(&[("x", &r)]).contains("| x | – |"));
+}
+
+#[test]
+fn occupancy_protocol_excludes_waypoints_where_the_ground_truth_collides() {
+    // A at t = 1 s: the car covers the ground truth's footprint too, so UniAD's protocol does not
+    // count the prediction's collision there. At t = 2 s the near miss stays a miss (the footprint
+    // is not wider than the box). At t = 3 s the footprint, 14 cells ahead, reaches the diamond's
+    // cells (centre 9.25 m, ±0.25 m). B's objects are masked.
+    let r = run_with(Convention::Uniad, CollisionProtocol::Occupancy);
+    assert_eq!(r.protocol, CollisionProtocol::Occupancy);
+    assert_eq!(r.gt_collisions_excluded, Some(1));
+    close(r.collision.s1, 0.0);
+    close(r.collision.s2, 0.0);
+    close(r.collision.s3, 100.0);
+    close(r.collision.avg, 100.0 / 3.0);
+    // L2 does not depend on the protocol.
+    assert_eq!(r.l2, run(Convention::Uniad).l2);
+    let json = serde_json::to_value(&r).expect("a report serialises");
+    assert_eq!(json["protocol"], "occupancy");
+    assert_eq!(json["gt_collisions_excluded"], 1);
+    let table = markdown_table(&[("Ours", &r)]);
+    assert!(table.contains("collision protocol: occupancy"), "{table}");
+    // The box protocol's report says which protocol it used, without the occupancy count.
+    let boxed = serde_json::to_value(run(Convention::Uniad)).expect("serialises");
+    assert_eq!(boxed["protocol"], "box");
+    assert!(boxed.get("gt_collisions_excluded").is_none());
 }

@@ -6,7 +6,7 @@ use echovla::cli::augment::AugmentArgs;
 use echovla::cli::eval::report_from_files;
 use echovla::cli::modulate::{ModulateArgs, TrajectoryFile};
 use echovla::cli::plot::PlotArgs;
-use echovla::plan::eval::Convention;
+use echovla::plan::eval::{CollisionProtocol, Convention};
 use echovla::plan::modulate::modulate;
 use echovla::plan::Emotion;
 
@@ -103,7 +103,8 @@ fn eval_from_files_reports_malformed_lines() {
         ),
     )
     .expect("pred");
-    let report = report_from_files(&pred, &gt, Convention::Stp3).expect("the files are read");
+    let report = report_from_files(&pred, &gt, Convention::Stp3, CollisionProtocol::Box)
+        .expect("the files are read");
     assert_eq!(report.samples, 1);
     assert!((report.l2.avg.expect("scored") - 0.3).abs() < 1e-12);
     let lines: Vec<(String, Option<usize>)> = report
@@ -119,7 +120,13 @@ fn eval_from_files_reports_malformed_lines() {
         lines.contains(&(gt_name, Some(2))),
         "b has no readable prediction: {lines:?}"
     );
-    assert!(report_from_files(&dir.path().join("absent.jsonl"), &gt, Convention::Uniad).is_err());
+    assert!(report_from_files(
+        &dir.path().join("absent.jsonl"),
+        &gt,
+        Convention::Uniad,
+        CollisionProtocol::Box,
+    )
+    .is_err());
 }
 
 #[test]

@@ -10,7 +10,7 @@ use axum::http::StatusCode;
 use axum::routing::post;
 use axum::{Json, Router};
 use echovla::cli::eval::{report_from_server, EvalArgs};
-use echovla::plan::eval::Convention;
+use echovla::plan::eval::{CollisionProtocol, Convention};
 use serde_json::{json, Value};
 
 #[derive(Default)]
@@ -123,6 +123,7 @@ fn server_samples_are_scored_and_failures_kept() {
         timeout_s: 30,
         results: Some(results.clone()),
         convention: Convention::Uniad,
+        collision: CollisionProtocol::Box,
         name: "Ours".into(),
         json: true,
     };
@@ -188,6 +189,7 @@ fn unreachable_server_fails_every_sample_visibly() {
         timeout_s: 5,
         results: None,
         convention: Convention::Stp3,
+        collision: CollisionProtocol::Occupancy,
         name: "x".into(),
         json: false,
     };

@@ -9,7 +9,8 @@ use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::plan::eval::{
-    evaluate, markdown_table, read_jsonl, Convention, EvalReport, GroundTruth, Prediction,
+    evaluate, markdown_table, read_jsonl, CollisionProtocol, Convention, EvalReport, GroundTruth,
+    Prediction,
 };
 use crate::plan::remote::{run_dataset, DatasetSample, RemoteConfig};
 
@@ -39,6 +40,10 @@ pub struct EvalArgs {
     /// uniad: value at each horizon; stp3: mean up to each horizon.
     #[arg(long, default_value = "uniad")]
     pub convention: Convention,
+    /// box: the ego box at each waypoint, heading along the path, against the ground-truth boxes (the
+    /// paper's description); occupancy: UniAD's shifted, unrotated footprint on a 0.5 m grid.
+    #[arg(long, default_value = "box")]
+    pub collision: CollisionProtocol,
     /// Row label of the table.
     #[arg(long, default_value = "Ours")]
     pub name: String,
@@ -48,7 +53,9 @@ pub struct EvalArgs {
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let report = match (&args.pred, &args.gt, &args.server, &args.dataset) {
-        (Some(pred), Some(gt), None, None) => report_from_files(pred, gt, args.convention)?,
+        (Some(pred), Some(gt), None, None) => {
+            report_from_files(pred, gt, args.convention, args.collision)?
+        }
         (None, None, Some(url), Some(dataset)) => report_from_server(url, dataset, &args)?,
         _ => bail!("give either --pred and --gt, or --server and --dataset"),
     };
@@ -80,6 +87,7 @@ pub fn report_from_files(
     pred: &Path,
     gt: &Path,
     convention: Convention,
+    protocol: CollisionProtocol,
 ) -> anyhow::Result<EvalReport> {
     let (pred_name, gt_name) = (pred.display().to_string(), gt.display().to_string());
     let (truths, mut problems) = read_jsonl::<GroundTruth>(&read(gt)?, &gt_name);
@@ -89,6 +97,7 @@ pub fn report_from_files(
         &predictions,
         &truths,
         convention,
+        protocol,
         (&pred_name, &gt_name),
         problems,
     ))
@@ -153,6 +162,7 @@ pub fn report_from_server(
         &predictions,
         &truths,
         args.convention,
+        args.collision,
         (&name, &name),
         problems,
     );

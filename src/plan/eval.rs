@@ -4,8 +4,9 @@
 //! Per waypoint k, each metric is first averaged over the samples valid at k (mask true, both
 //! trajectories long enough); the figure at horizon h is that value at the waypoint of time h
 //! (`uniad`) or the mean of the values of the waypoints up to h (`stp3`, as ST-P3/VAD). Collision uses
-//! the box protocol: the ego box at each predicted waypoint, heading along the path, against the
-//! ground-truth boxes of other agents at that time ([`super::geometry`]). Samples whose ground truth
+//! the box protocol by default: the ego box at each predicted waypoint, heading along the path,
+//! against the ground-truth boxes of other agents at that time ([`super::geometry`]); or UniAD's
+//! occupancy-grid protocol ([`super::occupancy`]). Samples whose ground truth
 //! has no `objects` cannot be checked and are left out of the collision figures (counted in
 //! `collision_samples`). Every line that cannot be scored is a [`Problem`] with its line number.
 
@@ -15,6 +16,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use super::geometry::{path_headings, OrientedBox};
+use super::occupancy::sample_collisions;
 
 /// nuScenes keyframes are 2 Hz: waypoint k (0-based) is at 0.5·(k + 1) s.
 pub const WAYPOINT_SPACING_S: f64 = 0.5;
@@ -39,6 +41,41 @@ impl std::str::FromStr for Convention {
                 "unknown convention {other:?} (expected uniad or stp3)"
             )),
         }
+    }
+}
+
+/// How a waypoint's collision is decided (EVAL.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum CollisionProtocol {
+    /// The ego box at the waypoint, heading along the path, against the ground-truth boxes
+    /// (separating axes): the paper's description.
+    #[default]
+    Box,
+    /// UniAD / ST-P3: the unrotated, 0.5 m-shifted ego footprint on a 0.5 m occupancy grid of the
+    /// ground-truth boxes; waypoints where the ground truth collides are not counted.
+    Occupancy,
+}
+
+impl std::str::FromStr for CollisionProtocol {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "box" => Ok(CollisionProtocol::Box),
+            "occupancy" | "grid" => Ok(CollisionProtocol::Occupancy),
+            other => Err(format!(
+                "unknown collision protocol {other:?} (expected box or occupancy)"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for CollisionProtocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            CollisionProtocol::Box => "box",
+            CollisionProtocol::Occupancy => "occupancy",
+        })
     }
 }
 
@@ -92,8 +129,8 @@ impl Horizons {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
     pub convention: Convention,
-    /// The collision protocol used (only the box protocol is implemented).
-    pub protocol: String,
+    /// The collision protocol used.
+    pub protocol: CollisionProtocol,
     /// Samples scored for L2.
     pub samples: usize,
     /// Samples scored for collision (their ground truth has `objects`).
@@ -101,6 +138,9 @@ pub struct EvalReport {
     pub l2: Horizons,
     /// Collision rate in %.
     pub collision: Horizons,
+    /// Occupancy protocol: (sample, waypoint) pairs left uncounted because the ground truth collides.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gt_collisions_excluded: Option<usize>,
     pub problems: Vec<Problem>,
 }
 
@@ -129,6 +169,8 @@ pub fn read_jsonl<T: DeserializeOwned>(text: &str, file: &str) -> (Vec<(usize, T
 struct SampleMetrics {
     l2: Vec<Option<f64>>,
     collided: Option<Vec<Option<bool>>>,
+    /// Waypoints excluded by the occupancy protocol.
+    excluded: usize,
 }
 
 /// Scores predictions against ground truth (both with their line numbers); `problems` so far (from
@@ -137,6 +179,7 @@ pub fn evaluate(
     predictions: &[(usize, Prediction)],
     truths: &[(usize, GroundTruth)],
     convention: Convention,
+    protocol: CollisionProtocol,
     files: (&str, &str),
     mut problems: Vec<Problem>,
 ) -> EvalReport {
@@ -158,7 +201,7 @@ pub fn evaluate(
             problems.push(problem("token not in the ground truth".into()));
             continue;
         };
-        match sample_metrics(pred, &truths[gt_index].1) {
+        match sample_metrics(pred, &truths[gt_index].1, protocol) {
             Ok(m) => scored.push(m),
             Err(message) => problems.push(problem(message)),
         }
@@ -188,11 +231,13 @@ pub fn evaluate(
     let collision_refs: Vec<&[Option<f64>]> = collision_rows.iter().map(Vec::as_slice).collect();
     EvalReport {
         convention,
-        protocol: "box".into(),
+        protocol,
         samples: scored.len(),
         collision_samples: collision_rows.len(),
         l2: horizons(&l2_rows, convention),
         collision: horizons(&collision_refs, convention),
+        gt_collisions_excluded: (protocol == CollisionProtocol::Occupancy)
+            .then(|| scored.iter().map(|m| m.excluded).sum()),
         problems,
     }
 }
@@ -224,7 +269,11 @@ fn index_by_token<'a, T>(
     index
 }
 
-fn sample_metrics(pred: &Prediction, gt: &GroundTruth) -> Result<SampleMetrics, String> {
+fn sample_metrics(
+    pred: &Prediction,
+    gt: &GroundTruth,
+    protocol: CollisionProtocol,
+) -> Result<SampleMetrics, String> {
     let n = gt.trajectory.len();
     if pred.trajectory.len() != n {
         return Err(format!(
@@ -254,6 +303,7 @@ fn sample_metrics(pred: &Prediction, gt: &GroundTruth) -> Result<SampleMetrics, 
             })
         })
         .collect();
+    let mut excluded = 0;
     let collided = match &gt.objects {
         None => None,
         Some(objects) if objects.len() != n => {
@@ -261,6 +311,11 @@ fn sample_metrics(pred: &Prediction, gt: &GroundTruth) -> Result<SampleMetrics, 
                 "objects has {} lists for {n} waypoints",
                 objects.len()
             ))
+        }
+        Some(objects) if protocol == CollisionProtocol::Occupancy => {
+            let (hits, n) = sample_collisions(&pred.trajectory, &gt.trajectory, objects, &mask);
+            excluded = n;
+            Some(hits)
         }
         Some(objects) => {
             let yaws = path_headings(&pred.trajectory);
@@ -276,7 +331,11 @@ fn sample_metrics(pred: &Prediction, gt: &GroundTruth) -> Result<SampleMetrics, 
             )
         }
     };
-    Ok(SampleMetrics { l2, collided })
+    Ok(SampleMetrics {
+        l2,
+        collided,
+        excluded,
+    })
 }
 
 /// Per-waypoint means over valid samples, then the convention's figure at each horizon.
@@ -323,9 +382,15 @@ pub fn markdown_table(rows: &[(&str, &EvalReport)]) -> String {
             Convention::Uniad => "uniad (value at each horizon)",
             Convention::Stp3 => "stp3 (mean up to each horizon)",
         };
+        let protocol = match first.protocol {
+            CollisionProtocol::Box => "box (ego box at each waypoint vs. ground-truth boxes)".to_string(),
+            CollisionProtocol::Occupancy => format!(
+                "occupancy (UniAD: shifted ego footprint on a 0.5 m grid; {} waypoint(s) where the ground truth collides not counted)",
+                first.gt_collisions_excluded.unwrap_or(0)
+            ),
+        };
         out.push_str(&format!(
-            "\nConvention: {convention}; collision protocol: {} (ego box at each waypoint vs. ground-truth boxes); {} samples ({} with objects), {} problem(s).\n",
-            first.protocol,
+            "\nConvention: {convention}; collision protocol: {protocol}; {} samples ({} with objects), {} problem(s).\n",
             first.samples,
             first.collision_samples,
             first.problems.len()

@@ -6,6 +6,7 @@ pub mod cot;
 pub mod eval;
 pub mod geometry;
 pub mod modulate;
+pub mod occupancy;
 pub mod plot;
 pub mod remote;
 pub mod types;
