@@ -4,9 +4,10 @@
 //! Weights under `model.*` and `lm_head.weight` of the thinker (the embedding matrix when absent).
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{linear, linear_no_bias, Embedding, Linear, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
 
 use super::kv_cache::KvCache;
+use super::linear::{linear, linear_no_bias, Linear};
 use crate::config::TextConfig;
 
 /// 3-D position ids (t, h, w) of a run of tokens, as `get_rope_index` produces them.
@@ -303,7 +304,7 @@ impl TextModel {
         let lm_head = if vb.contains_tensor("lm_head.weight") {
             linear_no_bias(cfg.hidden_size, cfg.vocab_size, vb.pp("lm_head"))?
         } else {
-            Linear::new(embed_weight, None)
+            Linear::new(candle_nn::Linear::new(embed_weight, None))
         };
         Ok(Self {
             embed_tokens,

@@ -1,0 +1,68 @@
+//! Decode-time CPU kernels: the GEMV of `model::linear` against candle's matmul for the decoder's
+//! and the LM head's shapes, and one decode step of a mid-size random decoder (1024 wide, 12 layers,
+//! Qwen2's 151 936-token vocabulary) after a 256-token prompt. `ECHOVLA_GEMV=0` turns the GEMV off
+//! for the decode step, for an A/B run of the same binary.
+
+use candle_core::{DType, Device, Module, Tensor};
+use criterion::{criterion_group, criterion_main, Criterion};
+use echovla::config::ModelConfig;
+use echovla::model::linear::Linear;
+use echovla::model::text::{Positions3, TextModel};
+use echovla::weights::random::RandomBackend;
+
+fn gemv(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("gemv_1_row");
+    group.sample_size(10);
+    // (in, out): mid-size q/o and MLP, 3B MLP, the LM head of a 1024-wide model.
+    for (k, n) in [(1024, 2816), (2816, 1024), (2048, 11008), (1024, 151_936)] {
+        let w = Tensor::randn(0f32, 0.02, (n, k), &dev).expect("weights");
+        let x = Tensor::randn(0f32, 1.0, (1, 1, k), &dev).expect("input");
+        let candle = candle_nn::Linear::new(w, None);
+        let ours = Linear::new(candle.clone());
+        group.bench_function(format!("candle matmul {k}x{n}"), |b| {
+            b.iter(|| candle.forward(&x).expect("matmul"))
+        });
+        group.bench_function(format!("gemv {k}x{n}"), |b| {
+            b.iter(|| ours.forward(&x).expect("gemv"))
+        });
+    }
+    group.finish();
+}
+
+fn decode_step(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let config = ModelConfig::from_json_str(
+        r#"{"model_type": "qwen2_5_omni_thinker", "text_config": {
+            "vocab_size": 151936, "hidden_size": 1024, "intermediate_size": 2816,
+            "num_hidden_layers": 12, "num_attention_heads": 16, "num_key_value_heads": 4,
+            "rope_parameters": {"rope_type": "default", "rope_theta": 1000000.0, "mrope_section": [8, 12, 12]}}}"#,
+        "decode bench config",
+    )
+    .expect("config");
+    let vb = RandomBackend::var_builder(7, DType::F32, &dev);
+    let model = TextModel::new(&config.thinker.text_config, vb.pp("thinker")).expect("model");
+    let prompt: Vec<u32> = (0..256).map(|i| 1000 + i).collect();
+    let mut cache = model.new_cache();
+    let embeds = model.embed(&prompt).expect("embed");
+    model
+        .forward(&embeds, &Positions3::text(0, prompt.len()), &mut cache)
+        .expect("prefill");
+    let next = model.embed(&[4242]).expect("embed");
+    let gemv = std::env::var("ECHOVLA_GEMV").map_or(true, |v| v != "0");
+    let mut group = c.benchmark_group("decode_step_mid_1024x12_vocab151936");
+    group.sample_size(10);
+    group.bench_function(if gemv { "gemv" } else { "candle matmul" }, |b| {
+        b.iter(|| {
+            let h = model
+                .forward(&next, &Positions3::text(256, 1), &mut cache)
+                .expect("step");
+            cache.truncate(256);
+            model.logits(&h).expect("logits")
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, gemv, decode_step);
+criterion_main!(benches);
