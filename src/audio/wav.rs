@@ -326,7 +326,7 @@ fn check_duration(
 }
 
 /// Channel mean, as librosa's `to_mono`.
-fn downmix(interleaved: &[f32], channels: usize) -> Vec<f32> {
+pub(crate) fn downmix(interleaved: &[f32], channels: usize) -> Vec<f32> {
     if channels == 1 {
         return interleaved.to_vec();
     }

@@ -3,7 +3,7 @@
 //! input rate — the same samples `audio::wav` gives for the whole file (hound's scaling, channel
 //! mean), so that a streamed command and a one-shot request hear the same audio.
 
-use crate::audio::wav::{pcm_samples, AudioError, AudioLimits, PcmFormat};
+use crate::audio::wav::{downmix, pcm_samples, AudioError, AudioLimits, PcmFormat};
 
 use super::protocol::AudioFormat;
 
@@ -355,17 +355,6 @@ fn decode(bytes: &[u8], sample: Sample) -> Vec<f32> {
             .map(|b| scaled(i32::from_le_bytes([b[0], b[1], b[2], b[3]]), 32))
             .collect(),
     }
-}
-
-/// Channel mean, summed in the order `audio::wav` sums.
-fn downmix(interleaved: &[f32], channels: usize) -> Vec<f32> {
-    if channels == 1 {
-        return interleaved.to_vec();
-    }
-    interleaved
-        .chunks_exact(channels)
-        .map(|frame| frame.iter().sum::<f32>() / channels as f32)
-        .collect()
 }
 
 #[cfg(test)]

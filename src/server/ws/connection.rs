@@ -27,7 +27,7 @@ use crate::server::AppState;
 
 mod command;
 
-use command::{Command, CommandStart};
+use command::Command;
 
 /// Close codes (RFC 6455 §7.4.1).
 pub mod close {
@@ -280,24 +280,7 @@ impl Connection {
                 }
                 self.frame_announced = true;
             }
-            ClientMessage::CommandStart {
-                id,
-                audio_format,
-                sample_rate,
-                channels,
-                prompt,
-                system,
-                options,
-            } => {
-                let start = CommandStart {
-                    id,
-                    audio_format,
-                    sample_rate,
-                    channels,
-                    prompt,
-                    system,
-                    options,
-                };
+            ClientMessage::CommandStart(start) => {
                 if let Err((id, e)) = self.command_start(start) {
                     self.send(e.event(id));
                 }

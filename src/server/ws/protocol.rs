@@ -23,18 +23,7 @@ pub enum ClientMessage {
         timestamp: f64,
     },
     /// A spoken command begins; its audio follows as binary messages.
-    CommandStart {
-        id: String,
-        audio_format: AudioFormat,
-        /// Required for raw PCM; for WAV the header's rate, checked against this when given.
-        sample_rate: Option<u32>,
-        /// Interleaved channels of raw PCM (1 when absent); WAV headers carry their own.
-        channels: Option<u16>,
-        prompt: Option<String>,
-        system: Option<String>,
-        #[serde(default)]
-        options: OptionsJson,
-    },
+    CommandStart(CommandStart),
     CommandEnd {
         id: String,
     },
@@ -43,6 +32,22 @@ pub enum ClientMessage {
     },
     /// Application-level keep-alive for clients that cannot send WebSocket pings (browsers).
     Ping,
+}
+
+/// The fields of `command_start`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommandStart {
+    pub id: String,
+    pub audio_format: AudioFormat,
+    /// Required for raw PCM; for WAV the header's rate, checked against this when given.
+    pub sample_rate: Option<u32>,
+    /// Interleaved channels of raw PCM (1 when absent); WAV headers carry their own.
+    pub channels: Option<u16>,
+    pub prompt: Option<String>,
+    pub system: Option<String>,
+    #[serde(default)]
+    pub options: OptionsJson,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
@@ -258,13 +263,13 @@ mod tests {
                 "prompt":"go","options":{"max_new_tokens":8}}"#,
         );
         match start {
-            Ok(ClientMessage::CommandStart {
+            Ok(ClientMessage::CommandStart(CommandStart {
                 id,
                 audio_format,
                 sample_rate,
                 options,
                 ..
-            }) => {
+            })) => {
                 assert_eq!(id, "c1");
                 assert_eq!(audio_format, AudioFormat::PcmS16le);
                 assert_eq!(sample_rate, Some(16000));
@@ -295,6 +300,10 @@ mod tests {
         );
         assert_eq!(
             code(r#"{"type":"cancel","id":"c1","extra":1}"#),
+            Some(ErrorCode::InvalidMessage)
+        );
+        assert_eq!(
+            code(r#"{"type":"command_start","id":"c1","audio_format":"wav","extra":1}"#),
             Some(ErrorCode::InvalidMessage)
         );
         assert_eq!(code(r#"{"type":"frame"}"#), Some(ErrorCode::InvalidMessage));

@@ -4,12 +4,12 @@
 use std::time::{Duration, Instant};
 
 use super::super::audio_in::AudioStream;
-use super::super::protocol::{AudioFormat, ErrorCode, ServerEvent, WsError};
+use super::super::protocol::{CommandStart, ErrorCode, ServerEvent, WsError};
 use super::super::steps::Step;
 use super::Connection;
 use crate::audio::wav::{AudioError, AudioLimits};
 use crate::pipeline::session::{CommandSpec, PrefixSpec, SessionStep};
-use crate::server::validation::{check_options, check_text, OptionsJson};
+use crate::server::validation::{check_options, check_text};
 
 /// The command between `command_start` and its plan (or cancellation, or error).
 pub(super) struct Command {
@@ -22,16 +22,6 @@ pub(super) struct Command {
     timeout: Duration,
     pub(super) ended_at: Option<Instant>,
     pub(super) first_token_at: Option<Instant>,
-}
-
-pub(super) struct CommandStart {
-    pub(super) id: String,
-    pub(super) audio_format: AudioFormat,
-    pub(super) sample_rate: Option<u32>,
-    pub(super) channels: Option<u16>,
-    pub(super) prompt: Option<String>,
-    pub(super) system: Option<String>,
-    pub(super) options: OptionsJson,
 }
 
 fn check_command_text(start: &CommandStart, limits: &crate::server::Limits) -> Result<(), WsError> {
