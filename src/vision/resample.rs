@@ -138,22 +138,53 @@ fn sinc(x: f64) -> f64 {
 
 const PRECISION_BITS: u32 = 32 - 8 - 2;
 
-/// Per output pixel: first input index, tap count, and `ksize` fixed-point weights.
+/// How the f64 weights become fixed point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Quantisation {
+    /// PIL: 22 fractional bits.
+    Pil,
+    /// torch (`_compute_indices_int16_weights_aa`): the most bits that keep the largest weight
+    /// below 2^15, at most 22.
+    TorchInt16,
+}
+
+/// Per output pixel: first input index, tap count, and `ksize` fixed-point weights with
+/// `precision` fractional bits.
 struct Coefficients {
     ksize: usize,
+    precision: u32,
     bounds: Vec<(usize, usize)>,
     weights: Vec<i32>,
 }
 
-/// `precompute_coeffs` + `normalize_coeffs_8bpc` for the whole input range (box = 0..in_size).
-fn precompute_coeffs(in_size: usize, out_size: usize, filter: Filter) -> Coefficients {
+impl Coefficients {
+    /// `clip8`: add half, drop the fraction (arithmetic shift = floor), clamp to u8.
+    #[inline]
+    fn rounding(&self) -> i32 {
+        1 << (self.precision - 1)
+    }
+
+    #[inline]
+    fn clip8(&self, acc: i32) -> u8 {
+        (acc >> self.precision).clamp(0, 255) as u8
+    }
+}
+
+/// `precompute_coeffs` + `normalize_coeffs_8bpc` for the whole input range (box = 0..in_size);
+/// torch's `_compute_weights_aa` computes the same f64 weights.
+fn precompute_coeffs(
+    in_size: usize,
+    out_size: usize,
+    filter: Filter,
+    quantisation: Quantisation,
+) -> Coefficients {
     // PIL takes the box as C floats; for integer sizes the difference is exact.
     let scale = (in_size as f32 - 0.0f32) as f64 / out_size as f64;
     let filterscale = scale.max(1.0);
     let support = filter.support() * filterscale;
     let ksize = support.ceil() as usize * 2 + 1;
     let mut bounds = Vec::with_capacity(out_size);
-    let mut weights = vec![0i32; out_size * ksize];
+    let mut normalised = vec![0f64; out_size * ksize];
     let mut k = vec![0f64; ksize];
     for xx in 0..out_size {
         let center = (xx as f64 + 0.5) * scale;
@@ -168,32 +199,39 @@ fn precompute_coeffs(in_size: usize, out_size: usize, filter: Filter) -> Coeffic
             *kx = w;
             ww += w;
         }
-        let row = &mut weights[xx * ksize..(xx + 1) * ksize];
+        let row = &mut normalised[xx * ksize..(xx + 1) * ksize];
         for (x, kx) in k.iter().enumerate().take(taps) {
-            let w = if ww != 0.0 { kx / ww } else { *kx };
-            let scaled = w * f64::from(1u32 << PRECISION_BITS);
-            row[x] = if w < 0.0 {
-                (-0.5 + scaled) as i32
-            } else {
-                (0.5 + scaled) as i32
-            };
+            row[x] = if ww != 0.0 { kx / ww } else { *kx };
         }
         bounds.push((xmin, taps));
     }
+    let precision = match quantisation {
+        Quantisation::Pil => PRECISION_BITS,
+        Quantisation::TorchInt16 => {
+            let w_max = normalised.iter().copied().fold(normalised[0], f64::max);
+            (0..22)
+                .find(|p| (0.5 + w_max * f64::from(1u32 << (p + 1))) as i32 >= 1 << 15)
+                .unwrap_or(22)
+        }
+    };
+    let weights = normalised
+        .iter()
+        .map(|&w| {
+            let scaled = w * f64::from(1u32 << precision);
+            if w < 0.0 {
+                (-0.5 + scaled) as i32
+            } else {
+                (0.5 + scaled) as i32
+            }
+        })
+        .collect();
     Coefficients {
         ksize,
+        precision,
         bounds,
         weights,
     }
 }
-
-/// `clip8`: drop the fraction (arithmetic shift = floor) and clamp to u8.
-#[inline]
-fn clip8(acc: i32) -> u8 {
-    (acc >> PRECISION_BITS).clamp(0, 255) as u8
-}
-
-const ROUNDING: i32 = 1 << (PRECISION_BITS - 1);
 
 /// Resizes interleaved RGB8 (`width`×`height`) to `out_width`×`out_height` like PIL's
 /// `Image.resize((out_width, out_height), filter)` on an RGB image.
@@ -219,9 +257,10 @@ pub fn resize_rgb8(
     if !need_horizontal && !need_vertical {
         return pixels.to_vec();
     }
-    let vertical = precompute_coeffs(height, out_height, filter);
+    let vertical = precompute_coeffs(height, out_height, filter, Quantisation::Pil);
+    let horizontal = || precompute_coeffs(width, out_width, filter, Quantisation::Pil);
     if !need_vertical {
-        return horizontal_pass(pixels, width, 0, height, out_width, filter);
+        return horizontal_pass(pixels, width, 0, height, &horizontal());
     }
     if !need_horizontal {
         return vertical_pass(pixels, width, 0, &vertical);
@@ -235,14 +274,46 @@ pub fn resize_rgb8(
     let horizontal_first = !(dh > 0 && dh > dw * 2);
     if !horizontal_first {
         let temp = vertical_pass(pixels, width, 0, &vertical);
-        return horizontal_pass(&temp, width, 0, out_height, out_width, filter);
+        return horizontal_pass(&temp, width, 0, out_height, &horizontal());
     }
     // Only the input rows the vertical pass will read.
     let first_row = vertical.bounds[0].0;
     let (last_start, last_taps) = vertical.bounds[out_height - 1];
     let last_row = last_start + last_taps;
-    let temp = horizontal_pass(pixels, width, first_row, last_row, out_width, filter);
+    let temp = horizontal_pass(pixels, width, first_row, last_row, &horizontal());
     vertical_pass(&temp, out_width, first_row, &vertical)
+}
+
+/// Resizes interleaved RGB8 like torch's `interpolate(antialias=True)` on a u8 tensor
+/// (`upsample_avx_bilinear_bicubic_uint8`, the kernel torchvision's `resize` runs on CPUs with AVX2),
+/// for the bicubic and bilinear filters.
+pub fn resize_rgb8_torch(
+    pixels: &[u8],
+    width: usize,
+    height: usize,
+    out_width: usize,
+    out_height: usize,
+    filter: Filter,
+) -> Vec<u8> {
+    assert_eq!(
+        pixels.len(),
+        width * height * 3,
+        "RGB8 buffer of width·height·3 bytes"
+    );
+    assert!(
+        width > 0 && height > 0 && out_width > 0 && out_height > 0,
+        "resize sizes are positive"
+    );
+    let mut out = std::borrow::Cow::Borrowed(pixels);
+    if out_width != width {
+        let c = precompute_coeffs(width, out_width, filter, Quantisation::TorchInt16);
+        out = horizontal_pass(&out, width, 0, height, &c).into();
+    }
+    if out_height != height {
+        let c = precompute_coeffs(height, out_height, filter, Quantisation::TorchInt16);
+        out = vertical_pass(&out, out_width, 0, &c).into();
+    }
+    out.into_owned()
 }
 
 /// `ImagingResampleHorizontal_8bpc` over input rows `first_row..last_row`.
@@ -251,10 +322,9 @@ fn horizontal_pass(
     width: usize,
     first_row: usize,
     last_row: usize,
-    out_width: usize,
-    filter: Filter,
+    coeffs: &Coefficients,
 ) -> Vec<u8> {
-    let coeffs = precompute_coeffs(width, out_width, filter);
+    let out_width = coeffs.bounds.len();
     let rows = last_row - first_row;
     let mut out = vec![0u8; rows * out_width * 3];
     for (row_out, row_in) in out
@@ -265,13 +335,14 @@ fn horizontal_pass(
             let (xmin, taps) = coeffs.bounds[xx];
             let k = &coeffs.weights[xx * coeffs.ksize..xx * coeffs.ksize + taps];
             let src = &row_in[xmin * 3..(xmin + taps) * 3];
-            let (mut r, mut g, mut b) = (ROUNDING, ROUNDING, ROUNDING);
+            let half = coeffs.rounding();
+            let (mut r, mut g, mut b) = (half, half, half);
             for (w, s) in k.iter().zip(src.chunks_exact(3)) {
                 r += i32::from(s[0]) * w;
                 g += i32::from(s[1]) * w;
                 b += i32::from(s[2]) * w;
             }
-            px.copy_from_slice(&[clip8(r), clip8(g), clip8(b)]);
+            px.copy_from_slice(&[coeffs.clip8(r), coeffs.clip8(g), coeffs.clip8(b)]);
         }
     }
     out
@@ -286,7 +357,7 @@ fn vertical_pass(pixels: &[u8], width: usize, row_offset: usize, coeffs: &Coeffi
     for (yy, row_out) in out.chunks_exact_mut(stride).enumerate() {
         let (ymin, taps) = coeffs.bounds[yy];
         let k = &coeffs.weights[yy * coeffs.ksize..yy * coeffs.ksize + taps];
-        acc.fill(ROUNDING);
+        acc.fill(coeffs.rounding());
         for (y, w) in k.iter().enumerate() {
             let start = (ymin + y - row_offset) * stride;
             for (a, &s) in acc.iter_mut().zip(&pixels[start..start + stride]) {
@@ -294,7 +365,7 @@ fn vertical_pass(pixels: &[u8], width: usize, row_offset: usize, coeffs: &Coeffi
             }
         }
         for (o, &a) in row_out.iter_mut().zip(&acc) {
-            *o = clip8(a);
+            *o = coeffs.clip8(a);
         }
     }
     out
@@ -307,7 +378,7 @@ mod tests {
     #[test]
     fn coefficients_sum_to_one_in_fixed_point() {
         for (inp, out) in [(1600, 1596), (900, 896), (168, 392), (7, 3), (1, 56)] {
-            let c = precompute_coeffs(inp, out, Filter::Bicubic);
+            let c = precompute_coeffs(inp, out, Filter::Bicubic, Quantisation::Pil);
             for xx in 0..out {
                 let (_, taps) = c.bounds[xx];
                 let sum: i64 = c.weights[xx * c.ksize..xx * c.ksize + taps]

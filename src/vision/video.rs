@@ -4,15 +4,17 @@
 //! frame, rows temporal-step major with two consecutive frames per row.
 //!
 //! The Omni processor's `videos_kwargs` fix the bounds to 128·28·28 … 768·28·28 pixels, overriding the
-//! checkpoint's processor config; only a request may change them. Frames are resized with PIL's
-//! bicubic: transformers resizes video with torchvision, which differs by one u8 step on a few pixels.
-//! Rescale and normalisation follow the torchvision backend's fused arithmetic.
+//! checkpoint's processor config; only a request may change them. Frames are resized as torchvision
+//! resizes u8 tensors (`resample::resize_rgb8_torch`: not PIL's rounding, which differs on up to a
+//! quarter of the pixels by up to 4 levels). Rescale and normalisation follow the torchvision
+//! backend's fused arithmetic.
 
 use std::path::Path;
 
 use serde_json::Value;
 
 use super::preprocess::patchify;
+use super::resample::{resize_rgb8_torch, Filter};
 use super::settings::{load_sections, NormalizeOrder, PatchSettings};
 use super::{PixelBounds, RgbImage, VisionError, VisionInput};
 
@@ -95,6 +97,19 @@ impl VideoProcessor {
     pub fn from_config(section: &Value, origin: &str) -> Result<Self, VisionError> {
         let mut settings = PatchSettings::from_json(section, Self::OMNI_BOUNDS, origin)?;
         (settings.min_pixels, settings.max_pixels) = Self::OMNI_BOUNDS;
+        // torch's u8 resize kernel exists for these two; transformers turns others into other
+        // torchvision modes (or errors), which this port does not reproduce.
+        if let Some(f) = settings.filter {
+            if !matches!(f, Filter::Bicubic | Filter::Bilinear) {
+                return Err(VisionError::Config {
+                    origin: origin.to_string(),
+                    field: "resample".into(),
+                    message: format!(
+                        "{f:?} is not supported for video frames (bicubic 3 or bilinear 2)"
+                    ),
+                });
+            }
+        }
         Ok(Self { settings })
     }
 
@@ -147,7 +162,15 @@ impl VideoProcessor {
             )));
         }
         let (height, width) = s.target_size(h0, w0, overrides, origin)?;
-        let resized: Vec<Vec<u8>> = frames.iter().map(|f| s.resize(f, height, width)).collect();
+        let resized: Vec<Vec<u8>> = frames
+            .iter()
+            .map(|f| match s.filter {
+                Some(filter) if (h0, w0) != (height, width) => {
+                    resize_rgb8_torch(f.as_raw(), w0, h0, width, height, filter)
+                }
+                _ => f.as_raw().clone(),
+            })
+            .collect();
         let t = s.temporal_patch_size;
         let mut refs: Vec<&[u8]> = resized.iter().map(Vec::as_slice).collect();
         // `patchify`: pad to a multiple of T by repeating the last frame.
