@@ -79,7 +79,7 @@ fn resized_camera_jpeg_is_within_the_decoder_tolerance() {
 #[test]
 fn clips_match_the_video_processor() {
     let processor = VideoProcessor::from_model_dir(&model_dir()).unwrap();
-    for name in ["vision_video_4f", "vision_video_3f"] {
+    for name in ["vision_video_4f", "vision_video_3f", "vision_video_resize"] {
         let case = case_json(name);
         let conv_path = fixture(&format!("cases/{name}/conversation.json"));
         let conv: serde_json::Value =
