@@ -162,10 +162,24 @@ pub struct ThinkerConfig {
 impl ThinkerConfig {
     fn validate(&self) -> Result<(), String> {
         let t = &self.text_config;
-        if t.num_attention_heads == 0 || t.hidden_size % t.num_attention_heads != 0 {
+        if t.num_attention_heads == 0 {
+            return Err("text_config.num_attention_heads must be positive".into());
+        }
+        match t.explicit_head_dim {
+            Some(0) => return Err("text_config.head_dim must be positive".into()),
+            Some(_) => {}
+            None if t.hidden_size % t.num_attention_heads != 0 => {
+                return Err(format!(
+                    "text_config.hidden_size {} is not a multiple of num_attention_heads {} (and there is no head_dim)",
+                    t.hidden_size, t.num_attention_heads
+                ));
+            }
+            None => {}
+        }
+        if t.head_dim() % 2 != 0 {
             return Err(format!(
-                "text_config.hidden_size {} is not a multiple of num_attention_heads {}",
-                t.hidden_size, t.num_attention_heads
+                "text_config head_dim {} is odd (rotate-half rope needs an even head_dim)",
+                t.head_dim()
             ));
         }
         if t.num_key_value_heads == 0 || t.num_attention_heads % t.num_key_value_heads != 0 {
@@ -240,11 +254,16 @@ pub struct TextConfig {
     pub rope: TextRope,
     /// transformers 4.57 reads this level; see `ThinkerConfig::tie_word_embeddings`.
     pub tie_word_embeddings: bool,
+    /// `head_dim` when the file has one: not a declared field, but `Qwen2_5OmniAttention` and the
+    /// rotary embedding read it with `getattr` before falling back to hidden_size / heads.
+    #[serde(rename = "head_dim", skip_serializing_if = "Option::is_none")]
+    pub explicit_head_dim: Option<usize>,
 }
 
 impl TextConfig {
     pub fn head_dim(&self) -> usize {
-        self.hidden_size / self.num_attention_heads
+        self.explicit_head_dim
+            .unwrap_or(self.hidden_size / self.num_attention_heads)
     }
 }
 
@@ -278,6 +297,8 @@ struct RawTextConfig {
     rope_parameters: Option<Value>,
     #[serde(default = "defaults::yes")]
     tie_word_embeddings: bool,
+    #[serde(default)]
+    head_dim: Option<usize>,
 }
 
 impl<'de> Deserialize<'de> for TextConfig {
@@ -297,6 +318,7 @@ impl<'de> Deserialize<'de> for TextConfig {
             use_sliding_window: raw.use_sliding_window,
             rope,
             tie_word_embeddings: raw.tie_word_embeddings,
+            explicit_head_dim: raw.head_dim,
         })
     }
 }
@@ -631,6 +653,25 @@ mod tests {
         )
         .unwrap_err();
         assert!(err.to_string().contains("mrope_section"), "{err}");
+    }
+
+    #[test]
+    fn explicit_head_dim_wins_over_hidden_over_heads() {
+        // transformers reads text_config.head_dim with getattr: 4 heads of 24 on a 64-wide stream.
+        let cfg = ModelConfig::from_json_str(
+            &full(r#"{"hidden_size":64,"num_attention_heads":4,"head_dim":24,
+            "rope_parameters":{"rope_theta":1e6,"mrope_section":[4,4,4]}}"#),
+            "t",
+        )
+        .unwrap();
+        assert_eq!(cfg.thinker.text_config.head_dim(), 24);
+        // No head_dim and hidden not divisible by heads: a clear error.
+        let err = ModelConfig::from_json_str(
+            &full(r#"{"hidden_size":66,"num_attention_heads":4,"rope_parameters":{"mrope_section":[4,4,4]}}"#),
+            "cfg.json",
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("head_dim"), "{err}");
     }
 
     #[test]

@@ -103,6 +103,12 @@ fn text_thinker_only_checkpoint() {
 }
 
 #[test]
+fn explicit_text_head_dim() {
+    // text_config.head_dim 24 with hidden 32 and 2 heads: q/o are 48 wide, rope over 24.
+    check_against_reference("text_headdim", "tiny-headdim", LoadOptions::default());
+}
+
+#[test]
 fn lora_adapter_matches_peft_merge() {
     for adapter in ["adapter", "adapter_v4_names"] {
         let opts = LoadOptions {
