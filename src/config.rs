@@ -203,6 +203,23 @@ impl ThinkerConfig {
                 v.hidden_size, v.num_heads
             ));
         }
+        for (field, value) in [
+            ("patch_size", v.patch_size),
+            ("spatial_merge_size", v.spatial_merge_size),
+            ("temporal_patch_size", v.temporal_patch_size),
+        ] {
+            if value == 0 {
+                return Err(format!("vision_config.{field} must be positive"));
+            }
+        }
+        // `vision_utils.get_vision_window_index` divides by this many merged units (0 raises there).
+        if v.window_size / v.spatial_merge_size / v.patch_size == 0 {
+            return Err(format!(
+                "vision_config.window_size {} is smaller than spatial_merge_size·patch_size = {}",
+                v.window_size,
+                v.spatial_merge_size * v.patch_size
+            ));
+        }
         let a = &self.audio_config;
         if a.encoder_attention_heads == 0 || a.d_model % a.encoder_attention_heads != 0 {
             return Err(format!(
@@ -672,6 +689,19 @@ mod tests {
         )
         .unwrap_err();
         assert!(err.to_string().contains("head_dim"), "{err}");
+    }
+
+    #[test]
+    fn vision_window_smaller_than_a_merged_unit_is_rejected() {
+        let json = r#"{"model_type":"qwen2_5_omni_thinker",
+            "text_config":{"hidden_size":64,"num_attention_heads":4,"rope_parameters":{"mrope_section":[2,3,3]}},
+            "vision_config":{"hidden_size":32,"num_heads":2,"window_size":20},
+            "audio_config":{"d_model":32,"encoder_attention_heads":4}}"#;
+        let err = ModelConfig::from_json_str(json, "cfg.json").unwrap_err();
+        assert!(err.to_string().contains("window_size 20"), "{err}");
+        let zero = json.replace(r#""window_size":20"#, r#""spatial_merge_size":0"#);
+        let err = ModelConfig::from_json_str(&zero, "cfg.json").unwrap_err();
+        assert!(err.to_string().contains("spatial_merge_size"), "{err}");
     }
 
     #[test]
