@@ -196,6 +196,12 @@ impl ThinkerConfig {
                 t.rope.mrope_section
             ));
         }
+        for (field, name) in [
+            ("text_config.hidden_act", &t.hidden_act),
+            ("vision_config.hidden_act", &self.vision_config.hidden_act),
+        ] {
+            parse_activation(name).map_err(|e| format!("{field}: {e}"))?;
+        }
         let v = &self.vision_config;
         if v.num_heads == 0 || v.hidden_size % v.num_heads != 0 {
             return Err(format!(
@@ -229,6 +235,28 @@ impl ThinkerConfig {
         }
         Ok(())
     }
+}
+
+/// An activation by its transformers `ACT2FN` name, for the ones with the same numerics in candle.
+pub fn parse_activation(name: &str) -> Result<candle_nn::Activation, String> {
+    use candle_nn::Activation as A;
+    Ok(match name {
+        "silu" | "swish" => A::Silu,
+        // `GELUActivation`: the exact erf form.
+        "gelu" => A::Gelu,
+        // `NewGELUActivation` / `PytorchGELUTanh`: the tanh approximation.
+        "gelu_new" | "gelu_pytorch_tanh" => A::NewGelu,
+        "relu" => A::Relu,
+        "relu2" => A::Relu2,
+        "relu6" => A::Relu6,
+        "sigmoid" => A::Sigmoid,
+        "mish" => A::Mish,
+        other => {
+            return Err(format!(
+                "activation {other:?} is not supported (silu, gelu, gelu_new, gelu_pytorch_tanh, relu, relu2, relu6, sigmoid, mish)"
+            ))
+        }
+    })
 }
 
 /// `eos_token_id` may be one id or a list.
@@ -676,8 +704,10 @@ mod tests {
     fn explicit_head_dim_wins_over_hidden_over_heads() {
         // transformers reads text_config.head_dim with getattr: 4 heads of 24 on a 64-wide stream.
         let cfg = ModelConfig::from_json_str(
-            &full(r#"{"hidden_size":64,"num_attention_heads":4,"head_dim":24,
-            "rope_parameters":{"rope_theta":1e6,"mrope_section":[4,4,4]}}"#),
+            &full(
+                r#"{"hidden_size":64,"num_attention_heads":4,"head_dim":24,
+            "rope_parameters":{"rope_theta":1e6,"mrope_section":[4,4,4]}}"#,
+            ),
             "t",
         )
         .unwrap();
@@ -702,6 +732,23 @@ mod tests {
         let zero = json.replace(r#""window_size":20"#, r#""spatial_merge_size":0"#);
         let err = ModelConfig::from_json_str(&zero, "cfg.json").unwrap_err();
         assert!(err.to_string().contains("spatial_merge_size"), "{err}");
+    }
+
+    #[test]
+    fn unsupported_activation_names_the_field() {
+        let err = ModelConfig::from_json_str(
+            &full(
+                r#"{"hidden_size":64,"num_attention_heads":4,"hidden_act":"quick_gelu",
+            "rope_parameters":{"mrope_section":[2,3,3]}}"#,
+            ),
+            "cfg.json",
+        )
+        .unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("text_config.hidden_act") && msg.contains("quick_gelu"),
+            "{msg}"
+        );
     }
 
     #[test]

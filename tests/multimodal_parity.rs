@@ -108,3 +108,40 @@ fn frames_audio() {
 fn audio_in_video() {
     run_case(&tiny_omni(), "mm_audio_in_video");
 }
+
+/// A copy of a fixture model with the case's `config_overrides` ("section.field": value) applied
+/// to its config.json.
+fn model_with_overrides(case: &str) -> (tempfile::TempDir, Pipeline) {
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture(&format!("cases/{case}/case.json"))).unwrap(),
+    )
+    .unwrap();
+    let src = fixture(&format!("models/{}", meta["model"].as_str().unwrap()));
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir(&src).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), dir.path().join(entry.file_name())).unwrap();
+    }
+    let cfg_path = dir.path().join("config.json");
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+    for (key, value) in meta["config_overrides"].as_object().unwrap() {
+        let (section, field) = key.split_once('.').unwrap();
+        cfg[section][field] = value.clone();
+    }
+    std::fs::write(&cfg_path, serde_json::to_string(&cfg).unwrap()).unwrap();
+    let p = Pipeline::load(
+        dir.path().to_str().unwrap(),
+        &Device::Cpu,
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    (dir, p)
+}
+
+#[test]
+fn mlp_activations_follow_hidden_act() {
+    // gelu in the text MLP, tanh-gelu in the vision MLP (transformers' ACT2FN[hidden_act]).
+    let (_dir, p) = model_with_overrides("mm_headdim_activations");
+    run_case(&p, "mm_headdim_activations");
+}

@@ -206,12 +206,16 @@ struct Mlp {
     gate_proj: Linear,
     up_proj: Linear,
     down_proj: Linear,
+    /// `ACT2FN[hidden_act]` (silu in released checkpoints).
+    act: candle_nn::Activation,
 }
 
 impl Mlp {
     fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
         let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
         Ok(Self {
+            act: crate::config::parse_activation(&cfg.hidden_act)
+                .map_err(|e| candle_core::Error::Msg(format!("text_config.hidden_act: {e}")))?,
             gate_proj: linear_no_bias(h, i, vb.pp("gate_proj"))?,
             up_proj: linear_no_bias(h, i, vb.pp("up_proj"))?,
             down_proj: linear_no_bias(i, h, vb.pp("down_proj"))?,
@@ -222,7 +226,9 @@ impl Mlp {
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // The gated product in f32: in bf16 it is one more rounding of the same magnitude.
-        let gate = candle_nn::ops::silu(&self.gate_proj.forward(x)?.to_dtype(DType::F32)?)?;
+        let gate = self
+            .act
+            .forward(&self.gate_proj.forward(x)?.to_dtype(DType::F32)?)?;
         let up = self.up_proj.forward(x)?.to_dtype(DType::F32)?;
         self.down_proj.forward(&(gate * up)?.to_dtype(x.dtype())?)
     }

@@ -219,6 +219,8 @@ struct Mlp {
     gate_up: Linear,
     down: Linear,
     intermediate: usize,
+    /// `ACT2FN[hidden_act]` (silu in released checkpoints).
+    act: candle_nn::Activation,
 }
 
 impl Mlp {
@@ -232,12 +234,16 @@ impl Mlp {
             gate_up: Linear::new(weight, Some(bias)),
             down: candle_nn::linear(i, h, vb.pp("down_proj"))?,
             intermediate: i,
+            act: crate::config::parse_activation(&cfg.hidden_act)
+                .map_err(|e| candle_core::Error::Msg(format!("vision_config.hidden_act: {e}")))?,
         })
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let gate_up = self.gate_up.forward(x)?;
-        let gate = gate_up.narrow(1, 0, self.intermediate)?.silu()?;
+        let gate = self
+            .act
+            .forward(&gate_up.narrow(1, 0, self.intermediate)?)?;
         let up = gate_up.narrow(1, self.intermediate, self.intermediate)?;
         self.down.forward(&(gate * up)?)
     }
