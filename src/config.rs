@@ -162,10 +162,24 @@ pub struct ThinkerConfig {
 impl ThinkerConfig {
     fn validate(&self) -> Result<(), String> {
         let t = &self.text_config;
-        if t.num_attention_heads == 0 || t.hidden_size % t.num_attention_heads != 0 {
+        if t.num_attention_heads == 0 {
+            return Err("text_config.num_attention_heads must be positive".into());
+        }
+        match t.explicit_head_dim {
+            Some(0) => return Err("text_config.head_dim must be positive".into()),
+            Some(_) => {}
+            None if t.hidden_size % t.num_attention_heads != 0 => {
+                return Err(format!(
+                    "text_config.hidden_size {} is not a multiple of num_attention_heads {} (and there is no head_dim)",
+                    t.hidden_size, t.num_attention_heads
+                ));
+            }
+            None => {}
+        }
+        if t.head_dim() % 2 != 0 {
             return Err(format!(
-                "text_config.hidden_size {} is not a multiple of num_attention_heads {}",
-                t.hidden_size, t.num_attention_heads
+                "text_config head_dim {} is odd (rotate-half rope needs an even head_dim)",
+                t.head_dim()
             ));
         }
         if t.num_key_value_heads == 0 || t.num_attention_heads % t.num_key_value_heads != 0 {
@@ -182,11 +196,34 @@ impl ThinkerConfig {
                 t.rope.mrope_section
             ));
         }
+        for (field, name) in [
+            ("text_config.hidden_act", &t.hidden_act),
+            ("vision_config.hidden_act", &self.vision_config.hidden_act),
+        ] {
+            parse_activation(name).map_err(|e| format!("{field}: {e}"))?;
+        }
         let v = &self.vision_config;
         if v.num_heads == 0 || v.hidden_size % v.num_heads != 0 {
             return Err(format!(
                 "vision_config.hidden_size {} is not a multiple of num_heads {}",
                 v.hidden_size, v.num_heads
+            ));
+        }
+        for (field, value) in [
+            ("patch_size", v.patch_size),
+            ("spatial_merge_size", v.spatial_merge_size),
+            ("temporal_patch_size", v.temporal_patch_size),
+        ] {
+            if value == 0 {
+                return Err(format!("vision_config.{field} must be positive"));
+            }
+        }
+        // `vision_utils.get_vision_window_index` divides by this many merged units (0 raises there).
+        if v.window_size / v.spatial_merge_size / v.patch_size == 0 {
+            return Err(format!(
+                "vision_config.window_size {} is smaller than spatial_merge_size·patch_size = {}",
+                v.window_size,
+                v.spatial_merge_size * v.patch_size
             ));
         }
         let a = &self.audio_config;
@@ -198,6 +235,28 @@ impl ThinkerConfig {
         }
         Ok(())
     }
+}
+
+/// An activation by its transformers `ACT2FN` name, for the ones with the same numerics in candle.
+pub fn parse_activation(name: &str) -> Result<candle_nn::Activation, String> {
+    use candle_nn::Activation as A;
+    Ok(match name {
+        "silu" | "swish" => A::Silu,
+        // `GELUActivation`: the exact erf form.
+        "gelu" => A::Gelu,
+        // `NewGELUActivation` / `PytorchGELUTanh`: the tanh approximation.
+        "gelu_new" | "gelu_pytorch_tanh" => A::NewGelu,
+        "relu" => A::Relu,
+        "relu2" => A::Relu2,
+        "relu6" => A::Relu6,
+        "sigmoid" => A::Sigmoid,
+        "mish" => A::Mish,
+        other => {
+            return Err(format!(
+                "activation {other:?} is not supported (silu, gelu, gelu_new, gelu_pytorch_tanh, relu, relu2, relu6, sigmoid, mish)"
+            ))
+        }
+    })
 }
 
 /// `eos_token_id` may be one id or a list.
@@ -240,11 +299,16 @@ pub struct TextConfig {
     pub rope: TextRope,
     /// transformers 4.57 reads this level; see `ThinkerConfig::tie_word_embeddings`.
     pub tie_word_embeddings: bool,
+    /// `head_dim` when the file has one: not a declared field, but `Qwen2_5OmniAttention` and the
+    /// rotary embedding read it with `getattr` before falling back to hidden_size / heads.
+    #[serde(rename = "head_dim", skip_serializing_if = "Option::is_none")]
+    pub explicit_head_dim: Option<usize>,
 }
 
 impl TextConfig {
     pub fn head_dim(&self) -> usize {
-        self.hidden_size / self.num_attention_heads
+        self.explicit_head_dim
+            .unwrap_or(self.hidden_size / self.num_attention_heads)
     }
 }
 
@@ -278,6 +342,8 @@ struct RawTextConfig {
     rope_parameters: Option<Value>,
     #[serde(default = "defaults::yes")]
     tie_word_embeddings: bool,
+    #[serde(default)]
+    head_dim: Option<usize>,
 }
 
 impl<'de> Deserialize<'de> for TextConfig {
@@ -297,6 +363,7 @@ impl<'de> Deserialize<'de> for TextConfig {
             use_sliding_window: raw.use_sliding_window,
             rope,
             tie_word_embeddings: raw.tie_word_embeddings,
+            explicit_head_dim: raw.head_dim,
         })
     }
 }
@@ -631,6 +698,57 @@ mod tests {
         )
         .unwrap_err();
         assert!(err.to_string().contains("mrope_section"), "{err}");
+    }
+
+    #[test]
+    fn explicit_head_dim_wins_over_hidden_over_heads() {
+        // transformers reads text_config.head_dim with getattr: 4 heads of 24 on a 64-wide stream.
+        let cfg = ModelConfig::from_json_str(
+            &full(
+                r#"{"hidden_size":64,"num_attention_heads":4,"head_dim":24,
+            "rope_parameters":{"rope_theta":1e6,"mrope_section":[4,4,4]}}"#,
+            ),
+            "t",
+        )
+        .unwrap();
+        assert_eq!(cfg.thinker.text_config.head_dim(), 24);
+        // No head_dim and hidden not divisible by heads: a clear error.
+        let err = ModelConfig::from_json_str(
+            &full(r#"{"hidden_size":66,"num_attention_heads":4,"rope_parameters":{"mrope_section":[4,4,4]}}"#),
+            "cfg.json",
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("head_dim"), "{err}");
+    }
+
+    #[test]
+    fn vision_window_smaller_than_a_merged_unit_is_rejected() {
+        let json = r#"{"model_type":"qwen2_5_omni_thinker",
+            "text_config":{"hidden_size":64,"num_attention_heads":4,"rope_parameters":{"mrope_section":[2,3,3]}},
+            "vision_config":{"hidden_size":32,"num_heads":2,"window_size":20},
+            "audio_config":{"d_model":32,"encoder_attention_heads":4}}"#;
+        let err = ModelConfig::from_json_str(json, "cfg.json").unwrap_err();
+        assert!(err.to_string().contains("window_size 20"), "{err}");
+        let zero = json.replace(r#""window_size":20"#, r#""spatial_merge_size":0"#);
+        let err = ModelConfig::from_json_str(&zero, "cfg.json").unwrap_err();
+        assert!(err.to_string().contains("spatial_merge_size"), "{err}");
+    }
+
+    #[test]
+    fn unsupported_activation_names_the_field() {
+        let err = ModelConfig::from_json_str(
+            &full(
+                r#"{"hidden_size":64,"num_attention_heads":4,"hidden_act":"quick_gelu",
+            "rope_parameters":{"mrope_section":[2,3,3]}}"#,
+            ),
+            "cfg.json",
+        )
+        .unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("text_config.hidden_act") && msg.contains("quick_gelu"),
+            "{msg}"
+        );
     }
 
     #[test]
