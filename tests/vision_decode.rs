@@ -232,3 +232,32 @@ fn extreme_aspect_ratio_is_refused_like_the_reference() {
         .unwrap();
     assert_eq!(input.grid_thw, vec![[1, 2, 58]]);
 }
+
+#[test]
+fn jpegs_decode_to_pils_pixels_in_every_chroma_layout() {
+    // NAME.png is PIL's decode of NAME.jpg (tests/fixtures/cases/jpeg_decode/case.json).
+    let case: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture("cases/jpeg_decode/case.json")).unwrap(),
+    )
+    .unwrap();
+    let names = case["files"].as_array().unwrap();
+    assert_eq!(names.len(), 6);
+    for name in names {
+        let name = name.as_str().unwrap();
+        let jpeg = std::fs::read(fixture(&format!("cases/jpeg_decode/{name}.jpg"))).unwrap();
+        let png = std::fs::read(fixture(&format!("cases/jpeg_decode/{name}.png"))).unwrap();
+        let got = decode_image(&jpeg, name, &limits()).unwrap();
+        let want = decode_image(&png, name, &limits()).unwrap();
+        assert_eq!(got.dimensions(), want.dimensions(), "{name}");
+        let differing = got
+            .as_raw()
+            .iter()
+            .zip(want.as_raw())
+            .filter(|(a, b)| a != b)
+            .count();
+        assert_eq!(
+            differing, 0,
+            "{name}: {differing} channel values differ from PIL's"
+        );
+    }
+}

@@ -67,13 +67,13 @@ fn exact_size_images_match_bit_for_bit() {
 }
 
 #[test]
-fn resized_camera_jpeg_is_within_the_decoder_tolerance() {
-    // The resize and normalisation are bit-exact with PIL; what remains is JPEG decoding (zune-jpeg
-    // in the image crate vs PIL's libjpeg-turbo: ±1 on some pixels). Measured: 2.1e-3.
+fn resized_camera_jpeg_matches_the_reference() {
+    // JPEG decoding is libjpeg-turbo's (PIL's), the resize and normalisation are PIL's: what remains
+    // is f32 rounding of the normalisation.
     let (err, grid_ok) = image_case("vision_resize_1600x900");
     println!("vision_resize_1600x900: pixel_values rel L2 {err:.3e}");
     assert!(grid_ok, "image_grid_thw differs");
-    assert!(err < 1e-2, "rel L2 {err:.3e}");
+    assert!(err < 1e-6, "rel L2 {err:.3e}");
 }
 
 #[test]

@@ -7,10 +7,10 @@
 //! * 16-bit RGB(A) keeps the high byte (PIL unpacks `RGB;16B` that way), 16-bit grey is clipped to
 //!   255 (PIL's `I;16` → `RGB` conversion clips).
 //!
-//! PNG, BMP and WebP decode to PIL's exact pixels. JPEG goes through zune-jpeg (the image crate's
-//! decoder), which is not bit-exact with PIL's libjpeg-turbo: its IDCT, 14-bit colour conversion and
-//! rounded two-step chroma upsampling put ±1–2 on some pixels (after preprocessing: rel L2 2.1e-3 on the
-//! fixture's 4:4:4 camera JPEG, 3–4e-3 on 4:2:0 street scenes, up to 1.2e-2 on noise-heavy q95 4:2:0).
+//! PNG, BMP and WebP decode to PIL's exact pixels, and so does JPEG: it goes through libjpeg-turbo's
+//! decoder, PIL's own ([`super::jpeg`]). Only CMYK/YCCK JPEGs use zune-jpeg (the image crate's
+//! decoder), which is not bit-exact with libjpeg-turbo (its IDCT, 14-bit colour conversion and
+//! two-step chroma upsampling put ±1–2 on some pixels).
 //!
 //! EXIF orientation is not applied (neither `Image.open` nor the processor applies it). The header is
 //! checked against [`DecodeLimits`] before any pixel buffer is allocated, so a decompression bomb is
@@ -74,12 +74,17 @@ pub fn decode_image(
         detail: e.to_string(),
     };
     if format == ImageFormat::Jpeg && !jpeg_has_end_marker(bytes) {
-        // zune-jpeg fills a cut-off scan with grey; PIL refuses it ("image file is truncated").
+        // Decoders fill a cut-off scan with grey (libjpeg with a warning); PIL refuses it ("image file is truncated").
         return Err(VisionError::Corrupt {
             origin,
             format: "JPEG".into(),
             detail: "truncated: no end-of-image marker after the scan data".into(),
         });
+    }
+    if format == ImageFormat::Jpeg {
+        if let Some(image) = super::jpeg::decode_jpeg(bytes, &origin, limits)? {
+            return Ok(image);
+        }
     }
     let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
     let mut image_limits = image::Limits::default();
@@ -131,7 +136,7 @@ fn format_name(format: ImageFormat) -> &'static str {
     }
 }
 
-fn check_dimensions(
+pub(super) fn check_dimensions(
     width: u32,
     height: u32,
     limits: &DecodeLimits,

@@ -6,6 +6,7 @@
 //! groups frames in time.
 
 pub mod decode;
+mod jpeg;
 pub mod preprocess;
 pub mod resample;
 pub mod settings;
