@@ -18,10 +18,9 @@ async fn error_code(c: &mut Client) -> String {
     e["code"].as_str().unwrap_or_default().to_string()
 }
 
-/// A full command on a fresh session: the server still works.
-async fn still_serves(base: &str, spec: Arc<WsSpec>) {
-    let (mut c, _) = Client::open(base, spec).await;
-    c.frame(fixture(IMAGE), 0.0).await;
+/// A frame and a short command on `c` end in a plan.
+async fn plans_a_command(c: &mut Client, timestamp: f64) {
+    c.frame(fixture(IMAGE), timestamp).await;
     c.command(
         "ok",
         json!({"audio_format": "wav", "options": {"max_new_tokens": 4}}),
@@ -32,6 +31,12 @@ async fn still_serves(base: &str, spec: Arc<WsSpec>) {
     .await;
     let (_, plan) = c.result_of("ok").await;
     assert_eq!(plan["type"], "plan", "{plan}");
+}
+
+/// A full command on a fresh session: the server still works.
+async fn still_serves(base: &str, spec: Arc<WsSpec>) {
+    let (mut c, _) = Client::open(base, spec).await;
+    plans_a_command(&mut c, 0.0).await;
     c.close().await;
 }
 
@@ -86,17 +91,7 @@ async fn garbage_gets_error_events_and_the_server_goes_on() {
         "nothing answered the leftovers"
     );
     // The session still works after all that.
-    c.frame(fixture(IMAGE), 2.0).await;
-    c.command(
-        "ok",
-        json!({"audio_format": "wav", "options": {"max_new_tokens": 4}}),
-        &fixture(SHORT),
-        4096,
-        Duration::ZERO,
-    )
-    .await;
-    let (_, plan) = c.result_of("ok").await;
-    assert_eq!(plan["type"], "plan", "{plan}");
+    plans_a_command(&mut c, 2.0).await;
     c.close().await;
     still_serves(&server.base, spec).await;
     server.stop().await;

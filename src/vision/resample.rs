@@ -233,6 +233,19 @@ fn precompute_coeffs(
     }
 }
 
+/// The callers' invariants (the processors size both images): a whole RGB8 buffer, no empty side.
+fn check_sizes(pixels: &[u8], width: usize, height: usize, out_width: usize, out_height: usize) {
+    assert_eq!(
+        pixels.len(),
+        width * height * 3,
+        "RGB8 buffer of width·height·3 bytes"
+    );
+    assert!(
+        width > 0 && height > 0 && out_width > 0 && out_height > 0,
+        "resize sizes are positive"
+    );
+}
+
 /// Resizes interleaved RGB8 (`width`×`height`) to `out_width`×`out_height` like PIL's
 /// `Image.resize((out_width, out_height), filter)` on an RGB image.
 pub fn resize_rgb8(
@@ -243,15 +256,7 @@ pub fn resize_rgb8(
     out_height: usize,
     filter: Filter,
 ) -> Vec<u8> {
-    assert_eq!(
-        pixels.len(),
-        width * height * 3,
-        "RGB8 buffer of width·height·3 bytes"
-    );
-    assert!(
-        width > 0 && height > 0 && out_width > 0 && out_height > 0,
-        "resize sizes are positive"
-    );
+    check_sizes(pixels, width, height, out_width, out_height);
     let need_horizontal = out_width != width;
     let need_vertical = out_height != height;
     if !need_horizontal && !need_vertical {
@@ -295,15 +300,7 @@ pub fn resize_rgb8_torch(
     out_height: usize,
     filter: Filter,
 ) -> Vec<u8> {
-    assert_eq!(
-        pixels.len(),
-        width * height * 3,
-        "RGB8 buffer of width·height·3 bytes"
-    );
-    assert!(
-        width > 0 && height > 0 && out_width > 0 && out_height > 0,
-        "resize sizes are positive"
-    );
+    check_sizes(pixels, width, height, out_width, out_height);
     let mut out = std::borrow::Cow::Borrowed(pixels);
     if out_width != width {
         let c = precompute_coeffs(width, out_width, filter, Quantisation::TorchInt16);
