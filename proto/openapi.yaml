@@ -224,7 +224,7 @@ components:
           properties:
             code:
               type: string
-              enum: [invalid_request, payload_too_large, unsupported_media_type, unprocessable, not_found,
+              enum: [invalid_request, request_timeout, payload_too_large, unsupported_media_type, unprocessable, not_found,
                      model_not_found, method_not_allowed, queue_full, loading, model_unavailable,
                      shutting_down, deadline_exceeded, internal_error]
             message:
@@ -243,12 +243,12 @@ components:
         seed: { type: integer, minimum: 0 }
         ignore_eos: { type: boolean }
         constrain_cot: { type: boolean, description: "Enforce the canonical chain-of-thought format (default: on for the demo model, off otherwise)." }
-        min_pixels: { type: integer, minimum: 1 }
-        max_pixels: { type: integer, minimum: 1 }
-        video_min_pixels: { type: integer, minimum: 1 }
-        video_max_pixels: { type: integer, minimum: 1 }
+        min_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        max_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        video_min_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        video_max_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
         fps: { type: number, exclusiveMinimum: 0, description: Frame rate of `frame` parts. }
-        timeout_s: { type: number, exclusiveMinimum: 0, description: 'At most the server''s request timeout.' }
+        timeout_s: { type: number, exclusiveMinimum: 0, description: 'At most the server''s request timeout (--request-timeout-s); larger values are refused (422).' }
     PlanMultipart:
       type: object
       additionalProperties: false

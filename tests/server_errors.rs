@@ -395,7 +395,10 @@ async fn the_bad_input_battery_gets_typed_client_errors() {
 async fn a_full_queue_answers_429_with_retry_after() {
     let spec = Spec::load();
     let config = ServerConfig {
-        engine: echovla::engine::EngineConfig { queue_capacity: 1 },
+        engine: echovla::engine::EngineConfig {
+            queue_capacity: 1,
+            ..Default::default()
+        },
         ..ServerConfig::default()
     };
     let server = TestServer::start(config, || {

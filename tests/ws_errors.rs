@@ -246,3 +246,26 @@ fn the_shared_definitions_are_those_of_openapi() {
         );
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_overflowing_timeout_gets_an_error_event_and_the_session_goes_on() {
+    let server = TestServer::tiny(ServerConfig::default()).await;
+    let spec = Arc::new(WsSpec::load());
+    let (mut c, _) = Client::open(&server.base, spec).await;
+    // Raw text: the client-side schema check would refuse -1 before it is sent.
+    for t in ["1e308", "1e20", "-1"] {
+        c.send_text(format!(
+            r#"{{"type": "command_start", "id": "t", "audio_format": "wav", "options": {{"timeout_s": {t}}}}}"#
+        ))
+        .await;
+        let e = c.until("error").await;
+        assert_eq!(
+            (e["code"].as_str(), e["id"].as_str()),
+            (Some("unprocessable"), Some("t")),
+            "{e}"
+        );
+    }
+    plans_a_command(&mut c, 0.0).await;
+    c.close().await;
+    server.stop().await;
+}

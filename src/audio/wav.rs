@@ -114,7 +114,19 @@ pub enum AudioError {
     },
     #[error("{origin}: sample {index} is not a finite number")]
     NonFinite { origin: String, index: usize },
+    #[error(
+        "{origin}: sample {index} is {value:e}, beyond ±{MAX_FLOAT_SAMPLE} (+24 dBFS): not audio"
+    )]
+    OutOfRange {
+        origin: String,
+        index: usize,
+        value: f32,
+    },
 }
+
+/// Largest magnitude a float sample may have. Float WAVs may exceed full scale (±1) a little after
+/// mixing; +24 dBFS is far past any real recording, and refusing beyond it keeps energy features finite.
+pub const MAX_FLOAT_SAMPLE: f32 = 16.0;
 
 /// Reads and decodes a WAV file.
 pub fn read_wav_file(path: &Path, limits: &AudioLimits) -> Result<AudioClip, AudioError> {
@@ -213,11 +225,20 @@ fn header_error(origin: &str, e: hound::Error) -> AudioError {
     }
 }
 
+/// Float samples must be finite and within ±[`MAX_FLOAT_SAMPLE`].
 fn check_finite(origin: &str, samples: &[f32]) -> Result<(), AudioError> {
-    match samples.iter().position(|s| !s.is_finite()) {
-        Some(index) => Err(AudioError::NonFinite {
+    match samples
+        .iter()
+        .position(|s| !s.is_finite() || s.abs() > MAX_FLOAT_SAMPLE)
+    {
+        Some(index) if !samples[index].is_finite() => Err(AudioError::NonFinite {
             origin: origin.into(),
             index,
+        }),
+        Some(index) => Err(AudioError::OutOfRange {
+            origin: origin.into(),
+            index,
+            value: samples[index],
         }),
         None => Ok(()),
     }

@@ -31,11 +31,22 @@ pub struct ServeArgs {
     pub queue_capacity: usize,
     #[arg(long, default_value_t = 32 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// All audio of one request together (every clip), in seconds.
     #[arg(long, default_value_t = 60.0)]
     pub max_audio_s: f64,
     /// Largest image or frame, width × height.
     #[arg(long, default_value_t = 4096 * 4096)]
     pub max_image_pixels: u64,
+    /// Largest width or height of an image or frame.
+    #[arg(long, default_value_t = 16_384)]
+    pub max_image_side: u32,
+    /// Largest min_pixels / max_pixels a request may ask the image resize for.
+    #[arg(long, default_value_t = 12_845_056)]
+    pub max_resized_pixels: u64,
+    /// Prompt tokens (after templating) plus max_new_tokens; default: the model's
+    /// max_position_embeddings (larger values are capped at it).
+    #[arg(long)]
+    pub max_context_tokens: Option<usize>,
     /// Most frames (or chat images) per request.
     #[arg(long, default_value_t = 16)]
     pub max_frames: usize,
@@ -51,6 +62,16 @@ pub struct ServeArgs {
     /// Requests unfinished after this are cancelled (504).
     #[arg(long, default_value_t = 300.0)]
     pub request_timeout_s: f64,
+    /// A connection must send a whole request head within this long of opening or of its last
+    /// response; idle keep-alive connections are closed after it too.
+    #[arg(long, default_value_t = 10.0)]
+    pub header_timeout_s: f64,
+    /// A request body must arrive whole within this long of its head (408 otherwise).
+    #[arg(long, default_value_t = 60.0)]
+    pub body_timeout_s: f64,
+    /// Open connections at once; one more is answered 503 and closed.
+    #[arg(long, default_value_t = 512)]
+    pub max_connections: usize,
     /// On SIGINT/SIGTERM, in-flight requests may finish for this long before they are cancelled.
     #[arg(long, default_value_t = 30.0)]
     pub drain_timeout_s: f64,
@@ -68,22 +89,23 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             max_body_bytes: args.max_body_bytes,
             max_audio_s: positive("--max-audio-s", args.max_audio_s)?,
             max_image_pixels: args.max_image_pixels,
+            max_image_side: args.max_image_side,
+            max_resized_pixels: args.max_resized_pixels,
             max_frames: args.max_frames,
             max_new_tokens: args.max_new_tokens,
             default_max_new_tokens: args.default_max_new_tokens,
             max_text_bytes: args.max_text_bytes,
-            request_timeout: Duration::from_secs_f64(positive(
-                "--request-timeout-s",
-                args.request_timeout_s,
-            )?),
+            max_context_tokens: args.max_context_tokens,
+            request_timeout: seconds("--request-timeout-s", args.request_timeout_s)?,
+            header_timeout: seconds("--header-timeout-s", args.header_timeout_s)?,
+            body_timeout: seconds("--body-timeout-s", args.body_timeout_s)?,
+            max_connections: args.max_connections.max(1),
         },
         engine: EngineConfig {
             queue_capacity: args.queue_capacity.max(1),
+            ..EngineConfig::default()
         },
-        drain_timeout: Duration::from_secs_f64(positive(
-            "--drain-timeout-s",
-            args.drain_timeout_s,
-        )?),
+        drain_timeout: seconds("--drain-timeout-s", args.drain_timeout_s)?,
         served_model_name: args.served_model_name.clone(),
         ws: args.ws.limits()?,
     };
@@ -155,6 +177,13 @@ fn positive(flag: &str, v: f64) -> anyhow::Result<f64> {
         "{flag} must be a positive number, got {v}"
     );
     Ok(v)
+}
+
+/// A positive duration flag, at most a year (`Duration::from_secs_f64` panics past its range).
+pub(super) fn seconds(flag: &str, v: f64) -> anyhow::Result<Duration> {
+    const YEAR_S: f64 = 365.0 * 24.0 * 3600.0;
+    anyhow::ensure!(v <= YEAR_S, "{flag} must be at most {YEAR_S} s, got {v}");
+    Ok(Duration::from_secs_f64(positive(flag, v)?))
 }
 
 fn init_tracing(json: bool) {

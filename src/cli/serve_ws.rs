@@ -1,7 +1,5 @@
 //! `echovla serve`'s `--ws-*` flags: the limits of WebSocket driving sessions (`/v1/stream`).
 
-use std::time::Duration;
-
 use clap::{Args, ValueEnum};
 
 use crate::pipeline::session::ClampPolicy;
@@ -49,13 +47,7 @@ pub struct WsArgs {
 
 impl WsArgs {
     pub fn limits(&self) -> anyhow::Result<WsLimits> {
-        let seconds = |flag: &str, s: f64| -> anyhow::Result<Duration> {
-            if s.is_finite() && s > 0.0 {
-                Ok(Duration::from_secs_f64(s))
-            } else {
-                anyhow::bail!("{flag} must be a positive number of seconds, got {s}")
-            }
-        };
+        let seconds = super::serve::seconds;
         let positive = |flag: &str, n: usize| -> anyhow::Result<usize> {
             if n == 0 {
                 anyhow::bail!("{flag} must be at least 1")

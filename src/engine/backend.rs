@@ -5,14 +5,20 @@ use std::ops::ControlFlow;
 
 use super::task::{Completion, Task};
 use crate::pipeline::session::{SessionJob, StepReport};
-use crate::pipeline::PipelineError;
+use crate::pipeline::{PipelineError, RequestLimits};
 
 pub trait Backend: Send + 'static {
     /// The model id clients see (`/v1/models`, the `model` field of responses).
     fn model_name(&self) -> String;
 
-    /// Runs one task. `on_text` receives text deltas as they are decoded; returning `Break` stops
-    /// generation (the result then has `finish_reason` `Cancelled`).
+    /// Takes the server's limits (what the pipeline accepts), once, after loading.
+    fn apply_limits(&mut self, limits: &RequestLimits) {
+        let _ = limits;
+    }
+
+    /// Runs one task. `on_text` receives text deltas as they are decoded, and an empty delta
+    /// ([`crate::pipeline::POLL`]) between prefill chunks and for tokens without text; returning
+    /// `Break` stops generation (the result then has `finish_reason` `Cancelled`).
     fn run(
         &mut self,
         task: &Task,

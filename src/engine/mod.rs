@@ -30,6 +30,7 @@ pub use metrics::{EngineMetrics, MetricsRegistry};
 pub use pipeline_backend::PipelineBackend;
 pub use task::{Completion, Event, JobHandle, Submission, Task};
 
+use crate::pipeline::RequestLimits;
 use queue::{AdmissionQueue, PushError};
 use task::Job;
 
@@ -37,11 +38,17 @@ use task::Job;
 pub struct EngineConfig {
     /// Requests that may wait for the model; one more beyond these is refused.
     pub queue_capacity: usize,
+    /// Handed to the backend once it is loaded ([`Backend::apply_limits`]): the server's limits as
+    /// the pipeline checks them. `None` keeps the backend's own.
+    pub request_limits: Option<RequestLimits>,
 }
 
 impl Default for EngineConfig {
     fn default() -> Self {
-        Self { queue_capacity: 16 }
+        Self {
+            queue_capacity: 16,
+            request_limits: None,
+        }
     }
 }
 
@@ -113,9 +120,10 @@ impl Engine {
             service_ms_avg: AtomicU64::new(0),
         });
         let worker_shared = shared.clone();
+        let limits = config.request_limits.clone();
         let worker = std::thread::Builder::new()
             .name("echovla-model".into())
-            .spawn(move || worker::run(worker_shared, load));
+            .spawn(move || worker::run(worker_shared, load, limits));
         let worker = match worker {
             Ok(handle) => Some(handle),
             Err(e) => {

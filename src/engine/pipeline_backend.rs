@@ -7,7 +7,7 @@ use std::ops::ControlFlow;
 use super::backend::Backend;
 use super::task::{Completion, Task};
 use crate::pipeline::session::{SessionJob, StepReport};
-use crate::pipeline::{Pipeline, PipelineError, WAYPOINT_SPACING_S};
+use crate::pipeline::{Pipeline, PipelineError, RequestLimits, WAYPOINT_SPACING_S};
 use crate::plan::PlanParser;
 
 pub struct PipelineBackend {
@@ -26,6 +26,10 @@ impl PipelineBackend {
 impl Backend for PipelineBackend {
     fn model_name(&self) -> String {
         self.pipeline.name.clone()
+    }
+
+    fn apply_limits(&mut self, limits: &RequestLimits) {
+        self.pipeline.limits = limits.clone();
     }
 
     fn run(

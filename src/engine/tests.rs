@@ -82,13 +82,20 @@ fn setup(queue_capacity: usize, tokens: usize, delay_ms: u64) -> Setup {
     let registry = MetricsRegistry::new(Arc::new(recorder));
     let produced = Arc::new(AtomicUsize::new(0));
     let counter = produced.clone();
-    let engine = Engine::start(&EngineConfig { queue_capacity }, &registry, move || {
-        Ok(Scripted {
-            tokens,
-            delay: Duration::from_millis(delay_ms),
-            produced: counter,
-        })
-    });
+    let engine = Engine::start(
+        &EngineConfig {
+            queue_capacity,
+            ..EngineConfig::default()
+        },
+        &registry,
+        move || {
+            Ok(Scripted {
+                tokens,
+                delay: Duration::from_millis(delay_ms),
+                produced: counter,
+            })
+        },
+    );
     let until = Instant::now() + Duration::from_secs(5);
     while engine.state() == EngineState::Loading && Instant::now() < until {
         std::thread::sleep(Duration::from_millis(5));

@@ -16,10 +16,14 @@ use super::task::{Completion, Event, Job, Task};
 use super::{EngineState, Shared};
 use crate::generate::FinishReason;
 use crate::pipeline::session::StepReport;
-use crate::pipeline::GenerateOutput;
+use crate::pipeline::{GenerateOutput, RequestLimits};
 
 /// Loads the model, then serves jobs until the queue is closed and drained.
-pub(crate) fn run<B: Backend>(shared: Arc<Shared>, load: impl FnOnce() -> Result<B, String>) {
+pub(crate) fn run<B: Backend>(
+    shared: Arc<Shared>,
+    load: impl FnOnce() -> Result<B, String>,
+    limits: Option<RequestLimits>,
+) {
     let mut backend = match catch_unwind(AssertUnwindSafe(load)) {
         Ok(Ok(backend)) => backend,
         Ok(Err(message)) => return shared.load_failed(message),
@@ -27,6 +31,9 @@ pub(crate) fn run<B: Backend>(shared: Arc<Shared>, load: impl FnOnce() -> Result
             return shared.load_failed(format!("panicked: {}", panic_message(&*payload)))
         }
     };
+    if let Some(limits) = &limits {
+        backend.apply_limits(limits);
+    }
     shared.loaded(backend.model_name());
     while let Some(jobs) = shared.queue.pop_batch(1) {
         for job in jobs {
@@ -54,12 +61,20 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
     let mut first_token = false;
     let mut on_text = |delta: &str| {
         let now = Instant::now();
+        if job.stop_reason(now).is_some() {
+            return ControlFlow::Break(());
+        }
+        if delta.is_empty() {
+            // A poll (between prefill chunks, a token without text): stop if the caller is gone.
+            if job.events.is_closed() {
+                job.cancel.cancel(CancelReason::ClientGone);
+                return ControlFlow::Break(());
+            }
+            return ControlFlow::Continue(());
+        }
         if !first_token {
             first_token = true;
             metrics.ttft.record((now - job.submitted_at).as_secs_f64());
-        }
-        if job.stop_reason(now).is_some() {
-            return ControlFlow::Break(());
         }
         if job.events.send(Event::Token(delta.to_string())).is_err() {
             job.cancel.cancel(CancelReason::ClientGone);

@@ -4,16 +4,39 @@
 //! branch-free so it vectorises; other devices and dtypes use candle's op.
 
 use candle_core::{CpuStorage, DType, Layout, Result, Tensor};
+use rayon::prelude::*;
 
 /// softmax(x) along the last dimension; consumes `x` and, on the CPU, overwrites its buffer, so no
 /// other handle to that storage (a clone, a view) may be used afterwards.
 pub fn softmax_last_dim(x: Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == DType::F32 && x.is_contiguous() {
+    if supports_in_place(&x) {
         x.inplace_op1(&SoftmaxInPlace)?;
         Ok(x)
     } else {
         candle_nn::ops::softmax_last_dim(&x)
     }
+}
+
+/// Whether the in-place softmaxes run on `x` (a contiguous f32 CPU tensor).
+pub fn supports_in_place(x: &Tensor) -> bool {
+    x.device().is_cpu() && x.dtype() == DType::F32 && x.is_contiguous()
+}
+
+/// Causal softmax(x) along the last dimension of attention scores, in place (see
+/// [`supports_in_place`]): row r (counted over all leading dimensions) is query `r % rows_per_group`
+/// of a chunk whose first query sees `first_visible` keys; each query sees one more key than the one
+/// before. The visible keys get the softmax, the rest exact zeros, as an additive −∞ mask would
+/// give, without building the mask.
+pub fn causal_softmax_last_dim(
+    x: Tensor,
+    first_visible: usize,
+    rows_per_group: usize,
+) -> Result<Tensor> {
+    x.inplace_op1(&CausalSoftmaxInPlace {
+        first_visible,
+        rows_per_group: rows_per_group.max(1),
+    })?;
+    Ok(x)
 }
 
 struct SoftmaxInPlace;
@@ -24,29 +47,56 @@ impl candle_core::InplaceOp1 for SoftmaxInPlace {
     }
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> Result<()> {
-        let CpuStorage::F32(data) = storage else {
-            candle_core::bail!("softmax-last-dim-inplace: f32 only")
-        };
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("softmax-last-dim-inplace: contiguous input only")
-        };
-        let row = layout.dims().last().copied().unwrap_or(1).max(1);
-        let data = &mut data[start..end];
-        let rows = data.len() / row;
-        let threads = std::thread::available_parallelism()
-            .map_or(1, |n| n.get())
-            .min(rows.max(1));
-        let per_thread = rows.div_ceil(threads) * row;
-        std::thread::scope(|scope| {
-            for part in data.chunks_mut(per_thread.max(row)) {
-                scope.spawn(move || part.chunks_exact_mut(row).for_each(softmax_row));
-            }
-        });
+        let (data, row) = rows_of(storage, layout, self.name())?;
+        data.par_chunks_mut(row).for_each(softmax_row);
         Ok(())
     }
 }
 
+struct CausalSoftmaxInPlace {
+    first_visible: usize,
+    rows_per_group: usize,
+}
+
+impl candle_core::InplaceOp1 for CausalSoftmaxInPlace {
+    fn name(&self) -> &'static str {
+        "causal-softmax-last-dim-inplace"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> Result<()> {
+        let (data, row) = rows_of(storage, layout, self.name())?;
+        data.par_chunks_mut(row)
+            .enumerate()
+            .for_each(|(r, values)| {
+                let visible = (self.first_visible + r % self.rows_per_group).min(row);
+                let (seen, hidden) = values.split_at_mut(visible);
+                softmax_row(seen);
+                hidden.fill(0.0);
+            });
+        Ok(())
+    }
+}
+
+/// The contiguous f32 data of a tensor and its row length (the last dimension).
+fn rows_of<'a>(
+    storage: &'a mut CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> Result<(&'a mut [f32], usize)> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op}: f32 only")
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("{op}: contiguous input only")
+    };
+    let row = layout.dims().last().copied().unwrap_or(1).max(1);
+    Ok((&mut data[start..end], row))
+}
+
 fn softmax_row(row: &mut [f32]) {
+    if row.is_empty() {
+        return;
+    }
     let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut lanes = [0f32; 8];
     let mut chunks = row.chunks_exact_mut(8);
@@ -96,6 +146,31 @@ mod tests {
             let (a, b) = (exp(x), x.exp());
             assert!(((a - b) / b).abs() < 2.5e-7, "x={x}: {a} vs {b}");
         }
+    }
+
+    #[test]
+    fn causal_equals_a_masked_softmax() {
+        // Two groups of three queries after 4 cached keys: query i sees 5 + i keys.
+        let (rows, keys) = (3, 7);
+        let x = Tensor::randn(0f32, 3.0, (2, rows, keys), &Device::Cpu).unwrap();
+        let mask: Vec<f32> = (0..2 * rows)
+            .flat_map(|r| {
+                (0..keys).map(move |j| {
+                    if j < 5 + r % rows {
+                        0.0
+                    } else {
+                        f32::NEG_INFINITY
+                    }
+                })
+            })
+            .collect();
+        let mask = Tensor::from_vec(mask, (2, rows, keys), &Device::Cpu).unwrap();
+        let expected = candle_nn::ops::softmax_last_dim(&(&x + mask).unwrap()).unwrap();
+        let got = causal_softmax_last_dim(x.copy().unwrap(), 5, rows).unwrap();
+        let err = crate::tensor_util::rel_l2(&got, &expected).unwrap();
+        assert!(err < 1e-6, "{err}");
+        let got: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(got[5..7], [0.0, 0.0], "hidden keys are exact zeros");
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The thinker of Qwen2.5-Omni: one file per tower, TMRoPE, the fused forward.
 
+pub mod attention;
 pub mod audio_encoder;
 pub mod audio_stream;
 pub mod fast_softmax;

@@ -325,17 +325,6 @@ impl Walk {
     }
 }
 
-impl Positions3 {
-    /// Rows `a..b`.
-    pub fn slice(&self, a: usize, b: usize) -> Positions3 {
-        Positions3 {
-            t: self.t[a..b].to_vec(),
-            h: self.h[a..b].to_vec(),
-            w: self.w[a..b].to_vec(),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

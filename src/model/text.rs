@@ -6,6 +6,7 @@
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Embedding, VarBuilder};
 
+use super::attention::causal_attention;
 use super::kv_cache::KvCache;
 use super::linear::{linear, linear_no_bias, Linear};
 use crate::config::TextConfig;
@@ -35,6 +36,15 @@ impl Positions3 {
 
     pub fn is_empty(&self) -> bool {
         self.t.is_empty()
+    }
+
+    /// Rows `a..b`.
+    pub fn slice(&self, a: usize, b: usize) -> Positions3 {
+        Positions3 {
+            t: self.t[a..b].to_vec(),
+            h: self.h[a..b].to_vec(),
+            w: self.w[a..b].to_vec(),
+        }
     }
 
     fn axis(&self, a: usize) -> &[i64] {
@@ -163,7 +173,6 @@ impl Attention {
         x: &Tensor,
         cos: &Tensor,
         sin: &Tensor,
-        mask: Option<&Tensor>,
         cache: &mut KvCache,
         layer: usize,
     ) -> Result<Tensor> {
@@ -182,19 +191,8 @@ impl Attention {
         let q = candle_nn::rotary_emb::rope(&q, cos, sin)?;
         let k = candle_nn::rotary_emb::rope(&k, cos, sin)?;
         let (k, v) = cache.append(layer, &k, &v)?;
-        let n_rep = self.num_heads / self.num_kv_heads;
-        // GQA without materialising repeated K/V: the n_rep query heads of a kv group are contiguous
-        // (repeat_kv's order), so they become n_rep·L rows against that group's keys.
-        let q = q.reshape((b, self.num_kv_heads, n_rep * l, self.head_dim))?;
-        let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let mut att = (q.matmul(&k.t()?)? * scale)?;
-        if let Some(mask) = mask {
-            att = att.broadcast_add(mask)?;
-        }
-        let att = candle_nn::ops::softmax_last_dim(&att)?;
-        let out = att.matmul(&v.contiguous()?)?; // [b, kv, n_rep·l, d]
+        let out = causal_attention(&q, &k, &v, self.num_heads / self.num_kv_heads)?;
         let out = out
-            .reshape((b, self.num_heads, l, self.head_dim))?
             .transpose(1, 2)?
             .reshape((b, l, self.num_heads * self.head_dim))?
             .to_dtype(x.dtype())?;
@@ -266,14 +264,13 @@ impl DecoderLayer {
         x: &Tensor,
         cos: &Tensor,
         sin: &Tensor,
-        mask: Option<&Tensor>,
         cache: &mut KvCache,
         layer: usize,
     ) -> Result<Tensor> {
         // The residual stream stays in f32 whatever the weight dtype: in bf16 its rounding at every
         // block is the largest error source, and it costs one conversion per block output.
         let h = self.input_layernorm.forward(x)?;
-        let attn = self.self_attn.forward(&h, cos, sin, mask, cache, layer)?;
+        let attn = self.self_attn.forward(&h, cos, sin, cache, layer)?;
         let x = (x + attn.to_dtype(DType::F32)?)?;
         let h = self.post_attention_layernorm.forward(&x)?;
         x + self.mlp.forward(&h)?.to_dtype(DType::F32)?
@@ -359,17 +356,10 @@ impl TextModel {
             candle_core::bail!("{} position ids for {l} tokens", positions.len())
         }
         let (cos, sin) = self.rotary.cos_sin(positions, DType::F32, &self.device)?;
-        let offset = cache.seq_len();
-        let n_rep = self.cfg.num_attention_heads / self.cfg.num_key_value_heads;
-        let mask = if l > 1 {
-            Some(causal_mask(l, offset, n_rep, &self.device)?)
-        } else {
-            None
-        };
         cache.reserve(l);
         let mut x = embeds.to_dtype(DType::F32)?;
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(&x, &cos, &sin, mask.as_ref(), cache, i)?;
+            x = layer.forward(&x, &cos, &sin, cache, i)?;
         }
         cache.commit(l);
         self.norm.forward(&x)
@@ -379,29 +369,6 @@ impl TextModel {
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         self.lm_head.forward(hidden)?.to_dtype(DType::F32)
     }
-}
-
-/// Additive causal mask `[n_rep·L, offset+L]` for L new tokens after `offset` cached ones, rows
-/// repeated for the n_rep query heads of a kv group.
-fn causal_mask(l: usize, offset: usize, n_rep: usize, device: &Device) -> Result<Tensor> {
-    let total = offset + l;
-    let row: Vec<Vec<f32>> = (0..l)
-        .map(|i| {
-            (0..total)
-                .map(|j| {
-                    if j > offset + i {
-                        f32::NEG_INFINITY
-                    } else {
-                        0.0
-                    }
-                })
-                .collect()
-        })
-        .collect();
-    let data: Vec<f32> = (0..n_rep)
-        .flat_map(|_| row.iter().flatten().copied())
-        .collect();
-    Tensor::from_vec(data, (n_rep * l, total), device)
 }
 
 /// Index of the largest value of a 1-D f32 tensor (greedy decoding).

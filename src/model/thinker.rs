@@ -2,6 +2,7 @@
 //! their placeholders (as `Qwen2_5OmniThinkerModel.forward`'s masked_scatter), the decoder runs on the
 //! 3-D positions of `get_rope_index`, and decoding continues at `cache length + rope_delta`.
 
+use std::ops::ControlFlow;
 use std::sync::Arc;
 
 use candle_core::{Result, Tensor};
@@ -22,6 +23,19 @@ pub enum ThinkerError {
     Audio(#[from] super::audio_encoder::AudioEncoderError),
     #[error(transparent)]
     Vision(#[from] super::vision_encoder::VisionEncoderError),
+}
+
+/// Prompt tokens per decoder forward during a prefill: bounds the activations' memory (the attention
+/// scores are bounded separately, see `attention`) and how long a cancelled request keeps the model.
+pub const PREFILL_CHUNK_TOKENS: usize = 512;
+
+/// How a prefill ended.
+#[derive(Debug)]
+pub enum Prefill {
+    /// Final hidden states of every prompt token, `[1, L, H]`.
+    Done(Tensor),
+    /// Broken off between chunks by the caller.
+    Stopped,
 }
 
 pub struct Thinker {
@@ -68,14 +82,51 @@ impl Thinker {
         &self.config
     }
 
-    /// Prefill: the prompt's embeddings at its positions. Returns the final hidden states `[1, L, H]`.
+    /// Prefill: the prompt's embeddings `[1, L, H]` at its positions, in chunks of
+    /// [`PREFILL_CHUNK_TOKENS`]. Returns the final hidden states `[1, L, H]`.
     pub fn prefill(
         &self,
         embeds: &Tensor,
         positions: &Positions3,
         cache: &mut KvCache,
     ) -> Result<Tensor> {
-        self.text.forward(embeds, positions, cache)
+        match self
+            .prefill_interruptible(embeds, positions, cache, &mut || ControlFlow::Continue(()))?
+        {
+            Prefill::Done(hidden) => Ok(hidden),
+            Prefill::Stopped => candle_core::bail!("an uninterrupted prefill stopped"),
+        }
+    }
+
+    /// [`Thinker::prefill`] asking `between`, after each chunk but the last, whether to go on.
+    /// [`Prefill::Stopped`] when it broke off (the cache then holds the chunks done so far).
+    pub fn prefill_interruptible(
+        &self,
+        embeds: &Tensor,
+        positions: &Positions3,
+        cache: &mut KvCache,
+        between: &mut dyn FnMut() -> ControlFlow<()>,
+    ) -> Result<Prefill> {
+        let (_, l, _) = embeds.dims3()?;
+        if positions.len() != l {
+            candle_core::bail!("{} position ids for {l} tokens", positions.len())
+        }
+        if l <= PREFILL_CHUNK_TOKENS {
+            return Ok(Prefill::Done(self.text.forward(embeds, positions, cache)?));
+        }
+        let mut hidden = Vec::with_capacity(l.div_ceil(PREFILL_CHUNK_TOKENS));
+        for start in (0..l).step_by(PREFILL_CHUNK_TOKENS) {
+            if start > 0 && between().is_break() {
+                return Ok(Prefill::Stopped);
+            }
+            let end = (start + PREFILL_CHUNK_TOKENS).min(l);
+            let chunk = embeds.narrow(1, start, end - start)?;
+            hidden.push(
+                self.text
+                    .forward(&chunk, &positions.slice(start, end), cache)?,
+            );
+        }
+        Ok(Prefill::Done(Tensor::cat(&hidden, 1)?))
     }
 
     /// Logits (f32, `[vocab]`) of the last row of `hidden` `[1, L, H]`.

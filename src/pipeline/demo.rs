@@ -5,7 +5,7 @@
 use candle_core::{DType, Device};
 use serde_json::json;
 
-use super::media::{MediaLimits, Processors};
+use super::media::{Processors, RequestLimits};
 use super::{Pipeline, PipelineError};
 use crate::audio::mel::{FeatureExtractorConfig, LogMelSpectrogram};
 use crate::config::ModelConfig;
@@ -168,7 +168,7 @@ impl Pipeline {
             thinker,
             tokenizer,
             processors,
-            limits: MediaLimits::default(),
+            limits: RequestLimits::default(),
             device: device.clone(),
             dtype,
             plan_frame: Default::default(),

@@ -16,6 +16,16 @@ pub enum PipelineError {
     File { path: PathBuf, message: String },
     #[error("invalid request: {0}")]
     InvalidRequest(String),
+    /// A request over one of its limits (media counts, total audio): the server's 413.
+    #[error("{0}")]
+    LimitExceeded(String),
+    /// The token budget: prompt + max_new_tokens over the context.
+    #[error("the prompt is {prompt_tokens} tokens; with max_new_tokens {max_new_tokens} it exceeds the context of {context_tokens} tokens (max_context_tokens)")]
+    ContextTooLong {
+        prompt_tokens: usize,
+        max_new_tokens: usize,
+        context_tokens: usize,
+    },
     #[error("model computation failed: {0}")]
     Compute(#[from] candle_core::Error),
     #[error(transparent)]
@@ -39,11 +49,21 @@ pub enum PipelineError {
 }
 
 impl PipelineError {
+    /// Whether the request was refused for its size (413 rather than 422).
+    pub fn is_too_large(&self) -> bool {
+        matches!(
+            self,
+            PipelineError::LimitExceeded(_) | PipelineError::ContextTooLong { .. }
+        )
+    }
+
     /// Whether the request itself was at fault (bad media, bad options) rather than the server.
     pub fn is_client_error(&self) -> bool {
         matches!(
             self,
             PipelineError::InvalidRequest(_)
+                | PipelineError::LimitExceeded(_)
+                | PipelineError::ContextTooLong { .. }
                 | PipelineError::Audio(_)
                 | PipelineError::Resample(_)
                 | PipelineError::Features(_)

@@ -17,22 +17,30 @@ use crate::vision::{
 use super::request::{AudioInput, Conversation, EncodedMedia, MediaInput, RequestOptions};
 use super::PipelineError;
 
-/// What a request may carry.
+/// What a request may carry. The server builds these from its own limits (`server::Limits`), so
+/// that what validation let through is what the pipeline accepts.
 #[derive(Debug, Clone, PartialEq)]
-pub struct MediaLimits {
+pub struct RequestLimits {
+    /// Per clip (duration, rates, channels).
     pub audio: AudioLimits,
+    /// All audio of one request together (clips and video tracks), in seconds.
+    pub max_total_audio_s: f64,
     pub image: DecodeLimits,
     pub max_frames: usize,
     pub max_images: usize,
+    /// Prompt plus new tokens; `None`: the model's `max_position_embeddings`.
+    pub max_context_tokens: Option<usize>,
 }
 
-impl Default for MediaLimits {
+impl Default for RequestLimits {
     fn default() -> Self {
         Self {
             audio: AudioLimits::default(),
+            max_total_audio_s: AudioLimits::default().max_duration_s,
             image: DecodeLimits::default(),
             max_frames: 64,
-            max_images: 8,
+            max_images: 16,
+            max_context_tokens: None,
         }
     }
 }
@@ -79,7 +87,7 @@ pub struct PreparedMedia {
 pub fn prepare(
     conversation: &Conversation,
     processors: &Processors,
-    limits: &MediaLimits,
+    limits: &RequestLimits,
     opts: &RequestOptions,
 ) -> Result<PreparedMedia, PipelineError> {
     let mut out = PreparedMedia::default();
@@ -100,8 +108,8 @@ pub fn prepare(
             Part::Image(MediaInput::Image(media)) => {
                 n_images += 1;
                 if n_images > limits.max_images {
-                    return Err(PipelineError::InvalidRequest(format!(
-                        "more than {} images in one request",
+                    return Err(PipelineError::LimitExceeded(format!(
+                        "more than {} images in one request (max_images)",
                         limits.max_images
                     )));
                 }
@@ -127,8 +135,8 @@ pub fn prepare(
             }) => {
                 n_frames += frames.len();
                 if n_frames > limits.max_frames {
-                    return Err(PipelineError::InvalidRequest(format!(
-                        "more than {} frames in one request",
+                    return Err(PipelineError::LimitExceeded(format!(
+                        "more than {} frames in one request (max_frames)",
                         limits.max_frames
                     )));
                 }
@@ -170,6 +178,19 @@ pub fn prepare(
             }
         }
     }
+    let rate = processors.mel.config().sampling_rate as f64;
+    let hop = processors.mel.config().hop_length as f64;
+    let total_audio_s: f64 = out
+        .audios
+        .iter()
+        .map(|f| f.n_frames as f64 * hop / rate)
+        .sum();
+    if total_audio_s > limits.max_total_audio_s {
+        return Err(PipelineError::LimitExceeded(format!(
+            "{total_audio_s:.1} s of audio in one request exceeds the limit of {:.1} s (max_audio_s)",
+            limits.max_total_audio_s
+        )));
+    }
     if with_track > 0 && without_track > 0 {
         // transformers' use_audio_in_video is one flag for the whole prompt.
         return Err(PipelineError::InvalidRequest(
@@ -184,7 +205,7 @@ pub fn prepare(
 pub fn audio_features(
     audio: &AudioInput,
     processors: &Processors,
-    limits: &MediaLimits,
+    limits: &RequestLimits,
 ) -> Result<Features, PipelineError> {
     let clip = decode_audio(audio, &limits.audio)?;
     let rate = processors.mel.config().sampling_rate;

@@ -19,7 +19,7 @@ use serde::Serialize;
 
 pub use demo::{DEMO_MODEL_NAME, DEMO_NOTICE};
 pub use error::PipelineError;
-pub use media::{MediaLimits, Processors};
+pub use media::{Processors, RequestLimits};
 pub use plan::{PlanOutput, DRIVING_SYSTEM_PROMPT, DRIVING_USER_PROMPT, WAYPOINT_SPACING_S};
 pub use timings::Timings;
 
@@ -28,6 +28,7 @@ use crate::generate::constraint::{canonical_cot_regex, CompiledGrammar};
 use crate::generate::stream::TextStreamer;
 use crate::generate::{self, FinishReason, Sampler, SamplingParams, StopConfig, Usage};
 use crate::model::text::Positions3;
+use crate::model::thinker::Prefill;
 use crate::model::thinker::Thinker;
 use crate::prompt::conversation::Message;
 use crate::prompt::template;
@@ -42,7 +43,7 @@ pub struct Pipeline {
     pub tokenizer: Tokenizer,
     pub eos_token_ids: Vec<u32>,
     pub processors: Processors,
-    pub limits: MediaLimits,
+    pub limits: RequestLimits,
     pub device: Device,
     pub dtype: DType,
     /// The coordinate frame the model writes its trajectories in.
@@ -79,6 +80,24 @@ pub struct GenerateOutput {
     pub generated_ids: Vec<u32>,
 }
 
+/// What `on_text` receives between prefill chunks and for generated tokens that decode to no text:
+/// no text, only the chance to stop the work (return `Break`) without waiting for the next delta.
+pub const POLL: &str = "";
+
+impl GenerateOutput {
+    /// A generation stopped by its caller before the first token (during the prefill).
+    pub(crate) fn stopped(prompt_tokens: usize, start: Instant, mut timings: Timings) -> Self {
+        timings.total_ms = ms(start);
+        Self {
+            text: String::new(),
+            finish_reason: FinishReason::Cancelled,
+            usage: Usage::new(prompt_tokens, 0),
+            timings,
+            generated_ids: Vec::new(),
+        }
+    }
+}
+
 impl Pipeline {
     /// Loads a checkpoint directory (or a cached HF repo id).
     pub fn load(model: &str, device: &Device, opts: &LoadOptions) -> Result<Self, PipelineError> {
@@ -96,7 +115,7 @@ impl Pipeline {
             tokenizer,
             eos_token_ids,
             processors,
-            limits: MediaLimits::default(),
+            limits: RequestLimits::default(),
             device: device.clone(),
             dtype: ckpt.dtype,
             plan_frame: Default::default(),
@@ -125,10 +144,21 @@ impl Pipeline {
         }
         // Text-only prompts take get_rope_index's 1-D branch: positions 0..L, delta 0.
         let positions = Positions3::text(0, prompt_ids.len());
+        self.check_context(prompt_ids.len(), opts.max_new_tokens)?;
         let embeds = self.thinker.text.embed(prompt_ids)?;
         let mut cache = self.thinker.text.new_cache();
         let t = Instant::now();
-        let hidden = self.thinker.prefill(&embeds, &positions, &mut cache)?;
+        let hidden = match self.thinker.prefill_interruptible(
+            &embeds,
+            &positions,
+            &mut cache,
+            &mut || on_text(POLL),
+        )? {
+            Prefill::Done(hidden) => hidden,
+            Prefill::Stopped => {
+                return Ok(GenerateOutput::stopped(prompt_ids.len(), start, timings))
+            }
+        };
         let first_logits = if let Some(dump) = dump.as_deref_mut() {
             let logits = self.thinker.text.logits(&hidden)?.squeeze(0)?;
             record_prompt(dump, prompt_ids, &positions, 0, &logits)?;
@@ -198,15 +228,17 @@ impl Pipeline {
                 .map(|g| g as &mut dyn generate::TokenConstraint),
             |id| {
                 first_token_at.get_or_insert_with(Instant::now);
+                // Every token gives the caller a chance to stop, text or not (ignored EOS ids, bytes
+                // of an unfinished UTF-8 character).
                 if self.eos_token_ids.contains(&id) {
-                    return ControlFlow::Continue(());
+                    return on_text(POLL);
                 }
                 match streamer.push(&self.tokenizer, id) {
                     Ok(delta) if !delta.is_empty() => {
                         text.push_str(&delta);
                         on_text(&delta)
                     }
-                    Ok(_) => ControlFlow::Continue(()),
+                    Ok(_) => on_text(POLL),
                     Err(e) => {
                         stream_error = Some(e);
                         ControlFlow::Break(())
@@ -244,6 +276,35 @@ impl Pipeline {
             timings,
             generated_ids: generated.ids,
         })
+    }
+
+    /// The token budget, as TGI's validation: the prompt after templating and placeholder expansion
+    /// plus the tokens it may generate must fit the context. Checked before any encoder or decoder
+    /// runs, since the KV cache and the prefill grow with it.
+    pub fn check_context(
+        &self,
+        prompt_tokens: usize,
+        max_new_tokens: usize,
+    ) -> Result<(), PipelineError> {
+        let context_tokens = self.context_tokens();
+        if prompt_tokens.saturating_add(max_new_tokens) > context_tokens {
+            return Err(PipelineError::ContextTooLong {
+                prompt_tokens,
+                max_new_tokens,
+                context_tokens,
+            });
+        }
+        Ok(())
+    }
+
+    /// The context a request may fill: the configured limit, at most the model's
+    /// `max_position_embeddings`.
+    pub fn context_tokens(&self) -> usize {
+        let model = self.thinker.text.config().max_position_embeddings;
+        match self.limits.max_context_tokens {
+            Some(limit) => limit.min(model),
+            None => model,
+        }
     }
 
     /// The canonical-CoT grammar over this tokenizer, compiled on first use.

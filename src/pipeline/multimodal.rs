@@ -9,9 +9,10 @@ use candle_core::{Device, Tensor};
 
 use super::media::{prepare, PreparedMedia};
 use super::request::{Conversation, RequestOptions};
-use super::{record_prompt, GenerateOutput, Pipeline, PipelineError, Prefilled, Timings};
+use super::{record_prompt, GenerateOutput, Pipeline, PipelineError, Prefilled, Timings, POLL};
 use crate::dump::Dump;
 use crate::model::rope::{rope_index, RopeInputs};
+use crate::model::thinker::Prefill;
 use crate::prompt::placeholders::expand;
 use crate::prompt::template;
 
@@ -44,6 +45,7 @@ impl Pipeline {
             cfg.position_id_per_seconds,
             cfg.seconds_per_chunk,
         )?;
+        self.check_context(ids.len(), opts.generate.max_new_tokens)?;
         timings.preprocess_ms = ms(start);
         if let Some(dump) = dump.as_deref_mut() {
             record_media(dump, &media)?;
@@ -72,9 +74,16 @@ impl Pipeline {
         )?;
         let mut cache = self.thinker.text.new_cache();
         let t = Instant::now();
-        let hidden = self
-            .thinker
-            .prefill(&embeds.unsqueeze(0)?, &positions, &mut cache)?;
+        let prefill = self.thinker.prefill_interruptible(
+            &embeds.unsqueeze(0)?,
+            &positions,
+            &mut cache,
+            &mut || on_text(POLL),
+        )?;
+        let hidden = match prefill {
+            Prefill::Done(hidden) => hidden,
+            Prefill::Stopped => return Ok(GenerateOutput::stopped(ids.len(), start, timings)),
+        };
         let first_logits = if let Some(dump) = dump.as_deref_mut() {
             let logits = self.thinker.text.logits(&hidden)?.squeeze(0)?;
             record_prompt(dump, &ids, &positions, rope_delta, &logits)?;

@@ -379,6 +379,7 @@ impl DrivingSession {
             &prefix.image_grids,
             out.features.n_frames,
         )?;
+        p.check_context(ids.len(), spec.options.generate.max_new_tokens)?;
         let checked = prefix.matches(&ids, &positions, n_rows, p.tokenizer.special.audio_pad);
         if !checked {
             tracing::warn!("the cached prefix differs from the full prompt; prefilling it again");
@@ -517,6 +518,8 @@ fn build_prefix(
         .unwrap_or_default();
     let (ids, positions, _) =
         prompt_ids(p, &conversation, &counts, &image_grids, frames_for_one_row)?;
+    // The prefix alone must fit the context; the whole command is checked at its end.
+    p.check_context(ids.len(), 0)?;
     let special = &p.tokenizer.special;
     let at = ids
         .iter()

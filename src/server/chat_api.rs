@@ -11,7 +11,10 @@ use serde_json::Value;
 use super::body::{media_type, read_body};
 use super::error::{ApiError, ErrorKind};
 use super::limits::Limits;
-use super::media::{check_image, decode_audio, decode_base64, parse_data_url};
+use super::media::{
+    audio_duration_s, check_image, check_total_audio, decode_audio, decode_base64, parse_data_url,
+    MediaKind,
+};
 use super::openai::{
     finish_reason, AssistantMessage, ChatChunk, ChatCompletion, ChatMessage, ChatRequest, Choice,
     ChunkChoice, ContentPart, Delta,
@@ -190,6 +193,7 @@ fn conversation(messages: Vec<ChatMessage>, limits: &Limits) -> Result<Conversat
     let mut out = Vec::with_capacity(messages.len());
     let mut texts = Vec::new();
     let mut images = 0usize;
+    let mut audio_s = 0.0;
     for (i, message) in messages.into_iter().enumerate() {
         let role = match message.role.as_str() {
             "system" | "developer" => "system",
@@ -225,6 +229,7 @@ fn conversation(messages: Vec<ChatMessage>, limits: &Limits) -> Result<Conversat
             match part {
                 Part::Text(t) => texts.push(t.clone()),
                 Part::Image(_) => images += 1,
+                Part::Audio(MediaInput::Audio(clip)) => audio_s += audio_duration_s(clip),
                 _ => {}
             }
         }
@@ -235,10 +240,11 @@ fn conversation(messages: Vec<ChatMessage>, limits: &Limits) -> Result<Conversat
     }
     if images > limits.max_frames {
         return Err(ApiError::too_large(format!(
-            "{images} images exceed the limit of {}",
+            "{images} images exceed the limit of {} (max_frames)",
             limits.max_frames
         )));
     }
+    check_total_audio(limits, audio_s)?;
     check_text(limits, texts.iter().map(|t| Some(t.as_str())))?;
     Ok(out)
 }
@@ -260,13 +266,9 @@ fn content_part(
         ContentPart::Text { text } => Ok(Part::Text(text)),
         ContentPart::ImageUrl { image_url } => {
             let field = format!("{field}.image_url.url");
-            let (mime, _) = parse_data_url(&field, &image_url.url)?;
-            if !mime.to_ascii_lowercase().starts_with("image/") {
-                return Err(ApiError::unsupported(format!(
-                    "{field}: {mime:?} is not an image type"
-                )));
-            }
-            let bytes = decode_base64(&field, &image_url.url)?;
+            // Only data: URLs (the server fetches nothing); their type must be an image's.
+            parse_data_url(&field, &image_url.url)?;
+            let bytes = decode_base64(&field, &image_url.url, MediaKind::Image)?;
             Ok(Part::Image(MediaInput::Image(check_image(
                 &field, bytes, limits,
             )?)))
@@ -279,7 +281,11 @@ fn content_part(
                     input_audio.format
                 )));
             }
-            let bytes = decode_base64(&format!("{field}.data"), &input_audio.data)?;
+            let bytes = decode_base64(
+                &format!("{field}.data"),
+                &input_audio.data,
+                MediaKind::Audio,
+            )?;
             Ok(Part::Audio(MediaInput::Audio(decode_audio(
                 &field, &bytes, limits,
             )?)))

@@ -13,6 +13,8 @@ use crate::engine::{CancelReason, EngineError};
 pub enum ErrorKind {
     /// Malformed request: syntax, encoding, unknown or missing fields.
     InvalidRequest,
+    /// The request body did not arrive in time.
+    RequestTimeout,
     /// The body, an audio clip, an image or a frame count is over its limit.
     PayloadTooLarge,
     /// Wrong `Content-Type`, or a media format the server does not read.
@@ -35,6 +37,7 @@ impl ErrorKind {
     pub fn status(self) -> StatusCode {
         match self {
             ErrorKind::InvalidRequest => StatusCode::BAD_REQUEST,
+            ErrorKind::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
             ErrorKind::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             ErrorKind::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ErrorKind::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
@@ -52,6 +55,7 @@ impl ErrorKind {
     pub fn code(self) -> &'static str {
         match self {
             ErrorKind::InvalidRequest => "invalid_request",
+            ErrorKind::RequestTimeout => "request_timeout",
             ErrorKind::PayloadTooLarge => "payload_too_large",
             ErrorKind::UnsupportedMediaType => "unsupported_media_type",
             ErrorKind::Unprocessable => "unprocessable",
@@ -86,6 +90,10 @@ impl ApiError {
 
     pub fn invalid(message: impl Into<String>) -> Self {
         Self::new(ErrorKind::InvalidRequest, message)
+    }
+
+    pub fn request_timeout(message: impl Into<String>) -> Self {
+        Self::new(ErrorKind::RequestTimeout, message)
     }
 
     pub fn too_large(message: impl Into<String>) -> Self {
@@ -155,6 +163,7 @@ impl From<EngineError> for ApiError {
             EngineError::DeadlineExceeded => ErrorKind::DeadlineExceeded,
             // Only seen by a client still listening, which then did not cause it.
             EngineError::Cancelled(_) => ErrorKind::ShuttingDown,
+            EngineError::Backend(b) if b.is_too_large() => ErrorKind::PayloadTooLarge,
             EngineError::Backend(b) if b.is_client_error() => ErrorKind::Unprocessable,
             EngineError::Backend(_) | EngineError::Panicked(_) => ErrorKind::Internal,
         };

@@ -20,10 +20,42 @@ const BASE64: GeneralPurpose = GeneralPurpose::new(
     GeneralPurposeConfig::new().with_decode_padding_mode(DecodePaddingMode::Indifferent),
 );
 
-/// Decodes a base64 field; a `data:…;base64,` prefix is accepted too.
-pub fn decode_base64(field: &str, value: &str) -> Result<Vec<u8>, ApiError> {
+/// What a media field holds; a `data:` URL must name a MIME type of that kind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MediaKind {
+    Image,
+    Audio,
+}
+
+impl MediaKind {
+    fn mime_prefix(self) -> &'static str {
+        match self {
+            MediaKind::Image => "image/",
+            MediaKind::Audio => "audio/",
+        }
+    }
+
+    /// Refuses a `data:` URL's MIME type of another kind (`text/html` as an image).
+    pub fn check_mime(self, field: &str, mime: &str) -> Result<(), ApiError> {
+        if mime.to_ascii_lowercase().starts_with(self.mime_prefix()) {
+            Ok(())
+        } else {
+            Err(ApiError::unsupported(format!(
+                "{field}: {mime:?} is not an {} type",
+                self.mime_prefix().trim_end_matches('/')
+            )))
+        }
+    }
+}
+
+/// Decodes a base64 media field; a `data:<kind>/…;base64,` prefix is accepted too.
+pub fn decode_base64(field: &str, value: &str, kind: MediaKind) -> Result<Vec<u8>, ApiError> {
     let payload = match value.strip_prefix("data:") {
-        Some(_) => parse_data_url(field, value)?.1,
+        Some(_) => {
+            let (mime, payload) = parse_data_url(field, value)?;
+            kind.check_mime(field, mime)?;
+            payload
+        }
         None => value,
     };
     let compact: String = payload
@@ -57,15 +89,20 @@ pub fn parse_data_url<'a>(field: &str, url: &'a str) -> Result<(&'a str, &'a str
     Ok((mime, payload))
 }
 
-/// Checks an image's format and size from its header.
+/// Checks an image's format and size from its header. One rule, one status: an image is accepted
+/// when neither side exceeds `max_image_side` and width × height does not exceed
+/// `max_image_pixels`; otherwise 413 naming the limit.
 pub fn check_image(
     origin: &str,
     bytes: Vec<u8>,
     limits: &Limits,
 ) -> Result<EncodedMedia, ApiError> {
-    let reader = image::ImageReader::new(Cursor::new(&bytes))
+    let mut reader = image::ImageReader::new(Cursor::new(&bytes))
         .with_guessed_format()
         .map_err(|e| ApiError::unprocessable(format!("{origin}: cannot read the image: {e}")))?;
+    // Only the header is read here (no pixel buffer): the size rule below decides, not the
+    // decoders' allocation limits.
+    reader.no_limits();
     let Some(format) = reader.format() else {
         return Err(ApiError::unsupported(format!(
             "{origin}: not an image in a supported format (JPEG, PNG, WebP or BMP)"
@@ -75,6 +112,11 @@ pub fn check_image(
         image::ImageError::Unsupported(u) => {
             ApiError::unsupported(format!("{origin}: unsupported image ({format:?}): {u}"))
         }
+        // Some decoders refuse a header whose buffer size overflows before telling its size.
+        image::ImageError::Limits(_) => ApiError::too_large(format!(
+            "{origin}: the {format:?} image is too large to decode (max_image_side {}, max_image_pixels {})",
+            limits.max_image_side, limits.max_image_pixels
+        )),
         other => ApiError::unprocessable(format!("{origin}: corrupt {format:?} image: {other}")),
     })?;
     let pixels = w as u64 * h as u64;
@@ -83,9 +125,15 @@ pub fn check_image(
             "{origin}: the image is {w}×{h}"
         )));
     }
+    if w.max(h) > limits.max_image_side {
+        return Err(ApiError::too_large(format!(
+            "{origin}: {w}×{h} has a side over the limit of {} pixels (max_image_side)",
+            limits.max_image_side
+        )));
+    }
     if pixels > limits.max_image_pixels {
         return Err(ApiError::too_large(format!(
-            "{origin}: {w}×{h} = {pixels} pixels exceeds the limit of {}",
+            "{origin}: {w}×{h} = {pixels} pixels exceeds the limit of {} (max_image_pixels)",
             limits.max_image_pixels
         )));
     }
@@ -93,6 +141,25 @@ pub fn check_image(
         bytes,
         origin: origin.to_string(),
     })
+}
+
+/// All audio of one request (`total_s`, every clip together) against `max_audio_s`.
+pub fn check_total_audio(limits: &Limits, total_s: f64) -> Result<(), ApiError> {
+    if total_s > limits.max_audio_s {
+        return Err(ApiError::too_large(format!(
+            "{total_s:.1} s of audio in one request exceeds the limit of {:.1} s (max_audio_s)",
+            limits.max_audio_s
+        )));
+    }
+    Ok(())
+}
+
+/// Duration of a decoded clip (0 for media that are not decoded yet).
+pub fn audio_duration_s(audio: &AudioInput) -> f64 {
+    match audio {
+        AudioInput::Samples(clip) => clip.duration_s(),
+        _ => 0.0,
+    }
 }
 
 /// Decodes a WAV clip; the clip travels decoded so the worker does not redo it.
@@ -114,7 +181,7 @@ pub fn decode_audio(origin: &str, bytes: &[u8], limits: &Limits) -> Result<Audio
 fn audio_error(e: AudioError) -> ApiError {
     let message = e.to_string();
     match e {
-        AudioError::TooLong { .. } => ApiError::too_large(message),
+        AudioError::TooLong { .. } => ApiError::too_large(format!("{message} (max_audio_s)")),
         // Compressed or exotic WAV encodings; a RIFF file that fails to parse is corrupt instead.
         AudioError::UnsupportedFormat { .. } => ApiError::unsupported(message),
         _ => ApiError::unprocessable(message),
@@ -128,22 +195,46 @@ mod tests {
 
     #[test]
     fn base64_with_and_without_padding_and_data_url() {
-        assert_eq!(decode_base64("f", "aGk=").ok(), Some(b"hi".to_vec()));
-        assert_eq!(decode_base64("f", "aGk").ok(), Some(b"hi".to_vec()));
         assert_eq!(
-            decode_base64("f", "data:audio/wav;base64,aGk=").ok(),
+            decode_base64("f", "aGk=", MediaKind::Audio).ok(),
             Some(b"hi".to_vec())
         );
-        let bad = decode_base64("audio", "@@@")
+        assert_eq!(
+            decode_base64("f", "aGk", MediaKind::Audio).ok(),
+            Some(b"hi".to_vec())
+        );
+        assert_eq!(
+            decode_base64("f", "data:audio/wav;base64,aGk=", MediaKind::Audio).ok(),
+            Some(b"hi".to_vec())
+        );
+        let bad = decode_base64("audio", "@@@", MediaKind::Audio)
             .err()
             .map(|e| (e.kind, e.message));
         assert!(
             matches!(bad, Some((ErrorKind::InvalidRequest, m)) if m.starts_with("audio: invalid base64"))
         );
         assert_eq!(
-            decode_base64("f", "").err().map(|e| e.kind),
+            decode_base64("f", "", MediaKind::Audio)
+                .err()
+                .map(|e| e.kind),
             Some(ErrorKind::InvalidRequest)
         );
+    }
+
+    #[test]
+    fn data_urls_must_name_the_fields_kind() {
+        for (kind, url) in [
+            (MediaKind::Image, "data:text/html;base64,PGgxPmhpPC9oMT4="),
+            (MediaKind::Image, "data:audio/wav;base64,aGk="),
+            (MediaKind::Audio, "data:image/png;base64,aGk="),
+        ] {
+            assert_eq!(
+                decode_base64("image", url, kind).err().map(|e| e.kind),
+                Some(ErrorKind::UnsupportedMediaType),
+                "{url} as {kind:?}"
+            );
+        }
+        assert!(decode_base64("image", "data:image/PNG;base64,aGk=", MediaKind::Image).is_ok());
     }
 
     #[test]

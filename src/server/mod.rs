@@ -7,6 +7,7 @@
 
 mod body;
 mod chat_api;
+pub mod conn;
 pub mod error;
 pub mod limits;
 mod media;
@@ -96,7 +97,10 @@ impl Server {
         F: FnOnce() -> Result<B, String> + Send + 'static,
     {
         let metrics = Metrics::new();
-        let engine = Engine::start(&config.engine, &metrics.registry, load);
+        // One source of limits: the pipeline checks what validation checked.
+        let mut engine_config = config.engine.clone();
+        engine_config.request_limits = Some(config.limits.request_limits());
+        let engine = Engine::start(&engine_config, &metrics.registry, load);
         Server {
             state: AppState {
                 engine,
@@ -144,7 +148,8 @@ impl Server {
                 });
             }
         };
-        let server = axum::serve(listener, self.router()).with_graceful_shutdown(graceful);
+        let conn_limits = conn::ConnLimits::from(&*self.state.limits);
+        let server = conn::serve(listener, self.router(), conn_limits, graceful);
         // A client that stops reading can hold its connection open forever: stop waiting for it.
         let hard_stop = async move {
             if stopping_rx.wait_for(|s| *s).await.is_err() {
@@ -179,6 +184,7 @@ impl Server {
 /// All routes with their layers: request id, tracing, metrics, body limit, JSON fallbacks.
 pub fn router(state: AppState) -> Router {
     let body_limit = state.limits.max_body_bytes;
+    let limits = state.limits.clone();
     let metrics = state.metrics.clone();
     let api = Router::new()
         .route("/v1/plan", post(plan_api::handle))
@@ -191,8 +197,12 @@ pub fn router(state: AppState) -> Router {
         .fallback(meta_api::not_found)
         .method_not_allowed_fallback(meta_api::method_not_allowed)
         .with_state(state);
-    api.layer(axum::middleware::from_fn_with_state(metrics, metrics::track))
-        .layer(DefaultBodyLimit::max(body_limit))
+    api.layer(axum::middleware::from_fn_with_state(
+        limits,
+        conn::body_deadline,
+    ))
+    .layer(axum::middleware::from_fn_with_state(metrics, metrics::track))
+    .layer(DefaultBodyLimit::max(body_limit))
         .layer(
             ServiceBuilder::new()
                 .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))

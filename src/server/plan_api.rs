@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use super::body::{media_type, read_body};
 use super::error::ApiError;
-use super::media::decode_base64;
+use super::media::{decode_base64, MediaKind};
 use super::request_id::RequestId;
 use super::sse::{self, json_event, EventWriter};
 use super::validation::{check_plan, OptionsJson, RawMedia, RawPlan};
@@ -154,21 +154,27 @@ async fn read_json(request: Request, app: &AppState) -> Result<RawPlan, ApiError
     let body = read_body(request, app).await?;
     let json: PlanJson = serde_json::from_slice(&body)
         .map_err(|e| ApiError::invalid(format!("invalid JSON body: {e}")))?;
-    let media = |field: String, value: String| -> Result<RawMedia, ApiError> {
+    let media = |field: String, value: String, kind: MediaKind| -> Result<RawMedia, ApiError> {
         Ok(RawMedia {
-            bytes: decode_base64(&field, &value)?,
+            bytes: decode_base64(&field, &value, kind)?,
             origin: field,
         })
     };
     Ok(RawPlan {
-        image: json.image.map(|v| media("image".into(), v)).transpose()?,
+        image: json
+            .image
+            .map(|v| media("image".into(), v, MediaKind::Image))
+            .transpose()?,
         frames: json
             .frames
             .into_iter()
             .enumerate()
-            .map(|(i, v)| media(format!("frames[{i}]"), v))
+            .map(|(i, v)| media(format!("frames[{i}]"), v, MediaKind::Image))
             .collect::<Result<_, _>>()?,
-        audio: json.audio.map(|v| media("audio".into(), v)).transpose()?,
+        audio: json
+            .audio
+            .map(|v| media("audio".into(), v, MediaKind::Audio))
+            .transpose()?,
         prompt: json.prompt,
         system: json.system,
         options: json.options,

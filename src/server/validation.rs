@@ -60,8 +60,13 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
         seed: opts.seed.unwrap_or(0),
     };
     sampling.validate().map_err(ApiError::unprocessable)?;
-    check_pixel_bounds("", opts.min_pixels, opts.max_pixels)?;
-    check_pixel_bounds("video_", opts.video_min_pixels, opts.video_max_pixels)?;
+    check_pixel_bounds("", opts.min_pixels, opts.max_pixels, limits)?;
+    check_pixel_bounds(
+        "video_",
+        opts.video_min_pixels,
+        opts.video_max_pixels,
+        limits,
+    )?;
     if let Some(fps) = opts.fps {
         if !(fps.is_finite() && fps > 0.0) {
             return Err(ApiError::unprocessable(format!(
@@ -71,14 +76,7 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
     }
     let timeout = match opts.timeout_s {
         None => limits.request_timeout,
-        Some(s) if s.is_finite() && s > 0.0 => {
-            Duration::from_secs_f64(s).min(limits.request_timeout)
-        }
-        Some(s) => {
-            return Err(ApiError::unprocessable(format!(
-                "timeout_s must be > 0, got {s}"
-            )))
-        }
+        Some(s) => check_timeout(s, limits.request_timeout)?,
     };
     Ok(Checked {
         options: RequestOptions {
@@ -97,13 +95,40 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
     })
 }
 
-/// `{prefix}min_pixels` ≤ `{prefix}max_pixels`, both positive.
-fn check_pixel_bounds(prefix: &str, lo: Option<usize>, hi: Option<usize>) -> Result<(), ApiError> {
+/// A request's `timeout_s`: finite, positive and at most the server's request timeout. Checked
+/// before any conversion: `Duration::from_secs_f64` panics on values it cannot represent.
+pub fn check_timeout(s: f64, max: Duration) -> Result<Duration, ApiError> {
+    let max_s = max.as_secs_f64();
+    if !(s.is_finite() && s > 0.0 && s <= max_s) {
+        return Err(ApiError::unprocessable(format!(
+            "timeout_s must be in (0, {max_s}] seconds (request_timeout), got {s}"
+        )));
+    }
+    Ok(Duration::from_secs_f64(s))
+}
+
+/// `{prefix}min_pixels` ≤ `{prefix}max_pixels`, both positive and within the server's
+/// `max_resized_pixels`, so that no option can resize an image past what the server allows.
+fn check_pixel_bounds(
+    prefix: &str,
+    lo: Option<usize>,
+    hi: Option<usize>,
+    limits: &Limits,
+) -> Result<(), ApiError> {
     for (name, v) in [("min_pixels", lo), ("max_pixels", hi)] {
-        if v == Some(0) {
-            return Err(ApiError::unprocessable(format!(
-                "{prefix}{name} must be > 0"
-            )));
+        match v {
+            Some(0) => {
+                return Err(ApiError::unprocessable(format!(
+                    "{prefix}{name} must be > 0"
+                )))
+            }
+            Some(v) if v as u64 > limits.max_resized_pixels => {
+                return Err(ApiError::unprocessable(format!(
+                    "{prefix}{name} {v} exceeds the server's limit of {} (max_resized_pixels)",
+                    limits.max_resized_pixels
+                )))
+            }
+            _ => {}
         }
     }
     if let (Some(lo), Some(hi)) = (lo, hi) {
@@ -271,12 +296,56 @@ mod tests {
                 "{bad:?}"
             );
         }
+        for bad in [1e9, 1e308, f64::INFINITY, f64::NAN, -1.0, 301.0] {
+            let over = OptionsJson {
+                timeout_s: Some(bad),
+                ..Default::default()
+            };
+            assert_eq!(
+                kind(check_options(&over, &limits)),
+                Some(ErrorKind::Unprocessable),
+                "timeout_s {bad}"
+            );
+        }
         let short = OptionsJson {
-            timeout_s: Some(1e9),
+            timeout_s: Some(2.5),
             ..Default::default()
         };
         let d = check_options(&short, &limits).expect("valid").deadline;
-        assert!(d <= Instant::now() + limits.request_timeout);
+        assert!(d <= Instant::now() + Duration::from_secs_f64(2.5));
+        for (name, opts) in [
+            (
+                "min_pixels",
+                OptionsJson {
+                    min_pixels: Some(16_777_216),
+                    max_pixels: Some(16_777_216),
+                    ..Default::default()
+                },
+            ),
+            (
+                "max_pixels",
+                OptionsJson {
+                    max_pixels: Some(usize::MAX),
+                    ..Default::default()
+                },
+            ),
+            (
+                "video_min_pixels",
+                OptionsJson {
+                    video_min_pixels: Some(limits.max_resized_pixels as usize + 1),
+                    ..Default::default()
+                },
+            ),
+        ] {
+            let e = check_options(&opts, &limits).err();
+            assert!(
+                e.as_ref()
+                    .is_some_and(|e| e.kind == ErrorKind::Unprocessable
+                        && e.message.starts_with(name)
+                        && e.message.contains("max_resized_pixels")),
+                "{name}: {e:?}"
+            );
+        }
     }
 
     #[test]

@@ -181,7 +181,8 @@ impl ErrorCode {
 impl From<ErrorKind> for ErrorCode {
     fn from(kind: ErrorKind) -> Self {
         match kind {
-            ErrorKind::InvalidRequest => ErrorCode::InvalidRequest,
+            // No WebSocket message has a body deadline; mapped for completeness.
+            ErrorKind::InvalidRequest | ErrorKind::RequestTimeout => ErrorCode::InvalidRequest,
             ErrorKind::PayloadTooLarge => ErrorCode::PayloadTooLarge,
             ErrorKind::UnsupportedMediaType => ErrorCode::UnsupportedMediaType,
             ErrorKind::Unprocessable => ErrorCode::Unprocessable,
