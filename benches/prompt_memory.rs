@@ -51,9 +51,11 @@ fn measure(name: &str, p: &Pipeline, lengths: &[usize]) {
     println!("| prompt tokens | prefill s | peak above start (MB) | per 1k tokens (MB) | KV + hidden (MB) |");
     println!("|---|---|---|---|---|");
     for &l in lengths {
-        // Ordinary text ids (no special tokens), deterministic.
+        // Ordinary text ids (below the special tokens at the top of a real vocabulary; the demo's
+        // 256 byte tokens), deterministic.
+        let ordinary = if vocab > 2000 { vocab - 1000 } else { vocab.min(256) };
         let ids: Vec<u32> = (0..l as u32)
-            .map(|i| (i * 7919 + 13) % (vocab - 1000))
+            .map(|i| (i * 7919 + 13) % ordinary)
             .collect();
         let embeds = match p.thinker.text.embed(&ids) {
             Ok(e) => e,

@@ -29,6 +29,14 @@ pub struct ServeArgs {
     /// Requests that may wait for the model; more get 429.
     #[arg(long, default_value_t = 16)]
     pub queue_capacity: usize,
+    /// Sequences decoded together in one batched step (continuous batching); 1 serves one request
+    /// at a time.
+    #[arg(long, default_value_t = 8)]
+    pub max_batch_size: usize,
+    /// KV-cache memory (MiB) the running sequences may reserve together, each its prompt plus its
+    /// max_new_tokens; a request that does not fit waits. Default: no cap.
+    #[arg(long)]
+    pub kv_cache_mb: Option<usize>,
     #[arg(long, default_value_t = 32 * 1024 * 1024)]
     pub max_body_bytes: usize,
     /// All audio of one request together (every clip), in seconds.
@@ -103,6 +111,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         },
         engine: EngineConfig {
             queue_capacity: args.queue_capacity.max(1),
+            max_batch_size: args.max_batch_size.max(1),
+            kv_cache_bytes: args.kv_cache_mb.map(|mb| mb.saturating_mul(1 << 20)),
             ..EngineConfig::default()
         },
         drain_timeout: seconds("--drain-timeout-s", args.drain_timeout_s)?,

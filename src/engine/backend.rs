@@ -1,15 +1,22 @@
-//! What the worker thread drives: one model, called from one thread. A batching backend can later
-//! grow a `run_batch` beside `run` without changing the engine's interface to front ends.
+//! What the worker thread drives: one model, called from one thread. A backend that can batch hands
+//! the scheduler a [`Batcher`]: requests then become sequences that are prefilled a chunk at a time
+//! and decoded together, one batched forward per step; the others run a task whole through `run`.
 
 use std::ops::ControlFlow;
 
 use super::task::{Completion, Task};
+use crate::generate::FinishReason;
 use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::{PipelineError, RequestLimits};
 
 pub trait Backend: Send + 'static {
     /// The model id clients see (`/v1/models`, the `model` field of responses).
     fn model_name(&self) -> String;
+
+    /// Continuous batching, where the backend supports it (`None`: every task runs through `run`).
+    fn batcher(&mut self) -> Option<&mut dyn Batcher> {
+        None
+    }
 
     /// Takes the server's limits (what the pipeline accepts), once, after loading.
     fn apply_limits(&mut self, limits: &RequestLimits) {
@@ -36,4 +43,45 @@ pub trait Backend: Send + 'static {
             "this model backend has no streaming sessions".into(),
         ))
     }
+}
+
+/// A running sequence, as the scheduler names it.
+pub type SequenceId = u64;
+
+/// One token of a batched step, for one sequence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepToken {
+    /// New text; empty when the token added none yet (still a moment to check cancellation).
+    pub delta: String,
+    /// Set when the sequence is done.
+    pub finish: Option<FinishReason>,
+}
+
+/// The sequences a batching backend holds for the scheduler, by id.
+pub trait Batcher {
+    /// Prepares a chat or plan task as a sequence (media, encoders, prompt; no decoder work yet).
+    fn start(&mut self, id: SequenceId, task: &Task) -> Result<(), PipelineError>;
+
+    /// KV-cache bytes the sequence may come to hold (its prompt and all its new tokens).
+    fn kv_bytes(&self, id: SequenceId) -> usize;
+
+    /// Prefills the next chunk of the sequence's prompt; whether it is all cached now.
+    fn prefill(&mut self, id: SequenceId) -> Result<bool, PipelineError>;
+
+    /// One token for each of `ids` (all prefilled), in one batched forward. The outer error fails
+    /// the whole step; an inner one only its sequence.
+    fn decode(
+        &mut self,
+        ids: &[SequenceId],
+    ) -> Result<Vec<Result<StepToken, PipelineError>>, PipelineError>;
+
+    /// Removes a sequence and returns its completion (with the text its streamer still held).
+    fn finish(
+        &mut self,
+        id: SequenceId,
+        reason: FinishReason,
+    ) -> Result<(Completion, String), PipelineError>;
+
+    /// Drops a sequence without a result (cancelled, failed).
+    fn discard(&mut self, id: SequenceId);
 }

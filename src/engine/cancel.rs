@@ -77,6 +77,11 @@ impl CancelToken {
     pub fn is_cancelled(&self) -> bool {
         self.reason().is_some()
     }
+
+    /// Whether both are handles of one token.
+    pub fn same_as(&self, other: &CancelToken) -> bool {
+        Arc::ptr_eq(&self.0, &other.0)
+    }
 }
 
 #[cfg(test)]

@@ -71,6 +71,7 @@ pub const JOBS: &str = "echovla_jobs_total";
 pub const TTFT: &str = "echovla_time_to_first_token_seconds";
 pub const QUEUE_WAIT: &str = "echovla_queue_wait_seconds";
 pub const JOB_DURATION: &str = "echovla_job_duration_seconds";
+pub const DECODE_BATCH: &str = "echovla_decode_batch_size";
 
 /// How a job ended: the `outcome` label of [`JOBS`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -111,6 +112,8 @@ pub struct EngineMetrics {
     pub ttft: Histogram,
     pub queue_wait: Histogram,
     pub job_duration: Histogram,
+    /// Sequences in each batched decode step.
+    pub decode_batch: Histogram,
     registry: MetricsRegistry,
 }
 
@@ -145,6 +148,11 @@ impl EngineMetrics {
             Some(Unit::Seconds),
             "Submission to the end of the job.",
         );
+        r.describe_histogram(
+            DECODE_BATCH,
+            None,
+            "Sequences decoded together in one batched step (continuous batching).",
+        );
         // Register every labelled series at zero so that scrapers see them before the first event.
         for reason in CancelReason::ALL {
             let _ = r.counter(CANCELLATIONS, &[("reason", reason.as_str())]);
@@ -159,6 +167,7 @@ impl EngineMetrics {
             ttft: r.histogram(TTFT, &[]),
             queue_wait: r.histogram(QUEUE_WAIT, &[]),
             job_duration: r.histogram(JOB_DURATION, &[]),
+            decode_batch: r.histogram(DECODE_BATCH, &[]),
             registry: registry.clone(),
         }
     }

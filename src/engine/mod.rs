@@ -13,6 +13,7 @@ mod error;
 pub mod metrics;
 pub mod pipeline_backend;
 mod queue;
+mod scheduler;
 pub mod task;
 mod worker;
 
@@ -23,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 
-pub use backend::Backend;
+pub use backend::{Backend, Batcher, SequenceId, StepToken};
 pub use cancel::{CancelReason, CancelToken};
 pub use error::EngineError;
 pub use metrics::{EngineMetrics, MetricsRegistry};
@@ -41,6 +42,12 @@ pub struct EngineConfig {
     /// Handed to the backend once it is loaded ([`Backend::apply_limits`]): the server's limits as
     /// the pipeline checks them. `None` keeps the backend's own.
     pub request_limits: Option<RequestLimits>,
+    /// Sequences decoded together in one batched step (continuous batching); 1 serves one request
+    /// at a time.
+    pub max_batch_size: usize,
+    /// KV-cache memory the running sequences may reserve together (each its prompt plus
+    /// `max_new_tokens`); a sequence that does not fit waits for others to finish. `None`: no cap.
+    pub kv_cache_bytes: Option<usize>,
 }
 
 impl Default for EngineConfig {
@@ -48,6 +55,8 @@ impl Default for EngineConfig {
         Self {
             queue_capacity: 16,
             request_limits: None,
+            max_batch_size: 8,
+            kv_cache_bytes: None,
         }
     }
 }
@@ -65,7 +74,8 @@ pub(crate) struct Shared {
     queue: AdmissionQueue<Job>,
     state: RwLock<EngineState>,
     model: RwLock<Option<String>>,
-    running: Mutex<Option<CancelToken>>,
+    /// Cancel tokens of the jobs on the worker (several when batching).
+    running: Mutex<Vec<CancelToken>>,
     metrics: EngineMetrics,
     /// Moving average of one job's service time, for `Retry-After`.
     service_ms_avg: AtomicU64,
@@ -84,8 +94,18 @@ impl Shared {
         *self.model.write().unwrap_or_else(|p| p.into_inner()) = Some(name);
     }
 
-    fn set_running(&self, token: Option<CancelToken>) {
-        *self.running.lock().unwrap_or_else(|p| p.into_inner()) = token;
+    fn add_running(&self, token: &CancelToken) {
+        self.running
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(token.clone());
+    }
+
+    fn remove_running(&self, token: &CancelToken) {
+        self.running
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .retain(|t| !t.same_as(token));
     }
 
     fn record_service_time(&self, took: Duration) {
@@ -115,15 +135,15 @@ impl Engine {
             queue: AdmissionQueue::new(config.queue_capacity.max(1), metrics.queue_depth.clone()),
             state: RwLock::new(EngineState::Loading),
             model: RwLock::new(None),
-            running: Mutex::new(None),
+            running: Mutex::new(Vec::new()),
             metrics,
             service_ms_avg: AtomicU64::new(0),
         });
         let worker_shared = shared.clone();
-        let limits = config.request_limits.clone();
+        let worker_config = config.clone();
         let worker = std::thread::Builder::new()
             .name("echovla-model".into())
-            .spawn(move || worker::run(worker_shared, load, limits));
+            .spawn(move || worker::run(worker_shared, load, worker_config));
         let worker = match worker {
             Ok(handle) => Some(handle),
             Err(e) => {
@@ -205,11 +225,12 @@ impl Engine {
     /// Cancels the running job and everything queued.
     pub fn cancel_all(&self, reason: CancelReason) {
         self.shared.queue.for_each(|job| job.cancel.cancel(reason));
-        if let Some(token) = &*self
+        for token in self
             .shared
             .running
             .lock()
             .unwrap_or_else(|p| p.into_inner())
+            .iter()
         {
             token.cancel(reason);
         }

@@ -4,28 +4,40 @@
 
 use std::ops::ControlFlow;
 
-use super::backend::Backend;
+use std::collections::HashMap;
+
+use super::backend::{Backend, Batcher, SequenceId, StepToken};
 use super::task::{Completion, Task};
+use crate::generate::FinishReason;
 use crate::pipeline::session::{SessionJob, StepReport};
-use crate::pipeline::{Pipeline, PipelineError, RequestLimits, WAYPOINT_SPACING_S};
+use crate::pipeline::{Pipeline, PipelineError, RequestLimits, Sequence, WAYPOINT_SPACING_S};
 use crate::plan::PlanParser;
 
 pub struct PipelineBackend {
     pipeline: Pipeline,
     parser: PlanParser,
+    sequences: HashMap<SequenceId, Sequence>,
 }
 
 impl PipelineBackend {
     pub fn new(pipeline: Pipeline) -> Result<Self, PipelineError> {
         let parser = PlanParser::new(pipeline.plan_frame, WAYPOINT_SPACING_S)
             .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
-        Ok(Self { pipeline, parser })
+        Ok(Self {
+            pipeline,
+            parser,
+            sequences: HashMap::new(),
+        })
     }
 }
 
 impl Backend for PipelineBackend {
     fn model_name(&self) -> String {
         self.pipeline.name.clone()
+    }
+
+    fn batcher(&mut self) -> Option<&mut dyn Batcher> {
+        Some(self)
     }
 
     fn apply_limits(&mut self, limits: &RequestLimits) {
@@ -66,5 +78,106 @@ impl Backend for PipelineBackend {
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<StepReport, PipelineError> {
         job.run(&self.pipeline, on_text)
+    }
+}
+
+impl Batcher for PipelineBackend {
+    fn start(&mut self, id: SequenceId, task: &Task) -> Result<(), PipelineError> {
+        let sequence = match task {
+            Task::Plan(req) => self.pipeline.start_plan(req)?,
+            Task::Chat {
+                conversation,
+                options,
+            } => self.pipeline.start_chat(conversation, options)?,
+            Task::Session(job) => {
+                return Err(PipelineError::InvalidRequest(format!(
+                    "session step {} sent as a sequence",
+                    job.step.name()
+                )))
+            }
+        };
+        self.sequences.insert(id, sequence);
+        Ok(())
+    }
+
+    fn kv_bytes(&self, id: SequenceId) -> usize {
+        self.sequences
+            .get(&id)
+            .map_or(0, |s| s.max_tokens() * self.pipeline.kv_bytes_per_token())
+    }
+
+    fn prefill(&mut self, id: SequenceId) -> Result<bool, PipelineError> {
+        let pipeline = &self.pipeline;
+        let seq = self
+            .sequences
+            .get_mut(&id)
+            .ok_or_else(|| PipelineError::InvalidRequest(format!("no sequence {id}")))?;
+        pipeline.prefill_step(seq)
+    }
+
+    fn decode(
+        &mut self,
+        ids: &[SequenceId],
+    ) -> Result<Vec<Result<StepToken, PipelineError>>, PipelineError> {
+        // Take the sequences out for the step: the pipeline needs them all mutably at once.
+        let mut taken: Vec<(SequenceId, Sequence)> = Vec::with_capacity(ids.len());
+        for &id in ids {
+            if let Some(seq) = self.sequences.remove(&id) {
+                taken.push((id, seq));
+            }
+        }
+        let mut refs: Vec<&mut Sequence> = taken.iter_mut().map(|(_, s)| s).collect();
+        let result = self.pipeline.decode_step(&mut refs);
+        let present: Vec<SequenceId> = taken.iter().map(|(id, _)| *id).collect();
+        self.sequences.extend(taken);
+        let steps = result?;
+        let mut by_id: HashMap<SequenceId, Result<StepToken, PipelineError>> = present
+            .into_iter()
+            .zip(steps)
+            .map(|(id, r)| {
+                (
+                    id,
+                    r.map(|s| StepToken {
+                        delta: s.delta,
+                        finish: s.finish,
+                    }),
+                )
+            })
+            .collect();
+        Ok(ids
+            .iter()
+            .map(|id| {
+                by_id.remove(id).unwrap_or_else(|| {
+                    Err(PipelineError::InvalidRequest(format!("no sequence {id}")))
+                })
+            })
+            .collect())
+    }
+
+    fn finish(
+        &mut self,
+        id: SequenceId,
+        reason: FinishReason,
+    ) -> Result<(Completion, String), PipelineError> {
+        let seq = self
+            .sequences
+            .remove(&id)
+            .ok_or_else(|| PipelineError::InvalidRequest(format!("no sequence {id}")))?;
+        let out = self.pipeline.finish_sequence(seq, reason)?;
+        let plan = match out.plan {
+            Some(plan) => plan,
+            None => self.parser.parse(&out.generation.text),
+        };
+        Ok((
+            Completion {
+                generation: out.generation,
+                plan,
+            },
+            out.tail,
+        ))
+    }
+
+    fn discard(&mut self, id: SequenceId) {
+        self.sequences.remove(&id);
     }
 }

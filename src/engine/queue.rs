@@ -85,6 +85,15 @@ impl<T> AdmissionQueue<T> {
         }
     }
 
+    /// Up to `max` items waiting now, without blocking (none when empty).
+    pub fn try_pop_batch(&self, max: usize) -> Vec<T> {
+        let mut state = self.lock();
+        let n = max.min(state.items.len());
+        let batch = state.items.drain(..n).collect();
+        self.depth.set(state.items.len() as f64);
+        batch
+    }
+
     pub fn len(&self) -> usize {
         self.lock().items.len()
     }

@@ -13,16 +13,17 @@ use super::cancel::CancelReason;
 use super::error::EngineError;
 use super::metrics::Outcome;
 use super::task::{Completion, Event, Job, Task};
+use super::EngineConfig;
 use super::{EngineState, Shared};
 use crate::generate::FinishReason;
 use crate::pipeline::session::StepReport;
-use crate::pipeline::{GenerateOutput, RequestLimits};
+use crate::pipeline::GenerateOutput;
 
 /// Loads the model, then serves jobs until the queue is closed and drained.
 pub(crate) fn run<B: Backend>(
     shared: Arc<Shared>,
     load: impl FnOnce() -> Result<B, String>,
-    limits: Option<RequestLimits>,
+    config: EngineConfig,
 ) {
     let mut backend = match catch_unwind(AssertUnwindSafe(load)) {
         Ok(Ok(backend)) => backend,
@@ -31,19 +32,24 @@ pub(crate) fn run<B: Backend>(
             return shared.load_failed(format!("panicked: {}", panic_message(&*payload)))
         }
     };
-    if let Some(limits) = &limits {
+    if let Some(limits) = &config.request_limits {
         backend.apply_limits(limits);
     }
     shared.loaded(backend.model_name());
-    while let Some(jobs) = shared.queue.pop_batch(1) {
-        for job in jobs {
-            run_job(&shared, &mut backend, job);
+    if backend.batcher().is_some() {
+        super::scheduler::run(&shared, &mut backend, &config);
+    } else {
+        while let Some(jobs) = shared.queue.pop_batch(1) {
+            for job in jobs {
+                run_job(&shared, &mut backend, job);
+            }
         }
     }
     tracing::info!("model worker stopped");
 }
 
-fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
+/// Runs one job whole (sessions, and every job of a backend that does not batch).
+pub(super) fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
     let metrics = &shared.metrics;
     let started = Instant::now();
     metrics
@@ -55,7 +61,7 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
         tracing::info!(%reason, "cancelled while queued");
         return finish(shared, &job, Err(cancelled(reason)), started);
     }
-    shared.set_running(Some(job.cancel.clone()));
+    shared.add_running(&job.cancel);
     metrics.in_flight.increment(1.0);
     let _ = job.events.send(Event::Started);
     let mut first_token = false;
@@ -65,11 +71,8 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
             return ControlFlow::Break(());
         }
         if delta.is_empty() {
-            // A poll (between prefill chunks, a token without text): stop if the caller is gone.
-            if job.events.is_closed() {
-                job.cancel.cancel(CancelReason::ClientGone);
-                return ControlFlow::Break(());
-            }
+            // A poll (between prefill chunks, a token without text): `stop_reason` above saw
+            // whether the caller is gone.
             return ControlFlow::Continue(());
         }
         if !first_token {
@@ -89,7 +92,7 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
             .map(|c| Output::Completion(Box::new(c))),
     }));
     metrics.in_flight.decrement(1.0);
-    shared.set_running(None);
+    shared.remove_running(&job.cancel);
     let result = match result {
         Ok(Ok(output)) => match output.generation() {
             Some(generation) => {
@@ -115,7 +118,7 @@ fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
     finish(shared, &job, result, started);
 }
 
-fn cancelled(reason: CancelReason) -> EngineError {
+pub(super) fn cancelled(reason: CancelReason) -> EngineError {
     match reason {
         CancelReason::Deadline => EngineError::DeadlineExceeded,
         other => EngineError::Cancelled(other),
@@ -123,7 +126,7 @@ fn cancelled(reason: CancelReason) -> EngineError {
 }
 
 /// What a job produced: a request's completion, or a session step's report.
-enum Output {
+pub(super) enum Output {
     Completion(Box<Completion>),
     Step(StepReport),
 }
@@ -139,7 +142,12 @@ impl Output {
 }
 
 /// Records the outcome and sends the final event.
-fn finish(shared: &Shared, job: &Job, result: Result<Output, EngineError>, started: Instant) {
+pub(super) fn finish(
+    shared: &Shared,
+    job: &Job,
+    result: Result<Output, EngineError>,
+    started: Instant,
+) {
     let metrics = &shared.metrics;
     let outcome = match &result {
         Ok(_) => Outcome::Ok,
@@ -179,7 +187,7 @@ fn finish(shared: &Shared, job: &Job, result: Result<Output, EngineError>, start
     let _ = job.events.send(event);
 }
 
-fn panic_message(payload: &(dyn Any + Send)) -> String {
+pub(super) fn panic_message(payload: &(dyn Any + Send)) -> String {
     if let Some(s) = payload.downcast_ref::<&str>() {
         s.to_string()
     } else if let Some(s) = payload.downcast_ref::<String>() {

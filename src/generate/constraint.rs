@@ -79,13 +79,32 @@ impl CompiledGrammar {
             state: Some(self.index.initial_state()),
         }
     }
+
+    /// A walk resumed where [`GrammarState::position`] left it (a generation stepped by the engine
+    /// keeps only its position between steps).
+    pub fn resume(&self, position: GrammarPosition) -> GrammarState<'_> {
+        GrammarState {
+            grammar: self,
+            state: position.0,
+        }
+    }
 }
+
+/// Where a walk through a grammar stands, without the grammar.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GrammarPosition(Option<u32>);
 
 /// Where one generation stands in the grammar.
 pub struct GrammarState<'a> {
     grammar: &'a CompiledGrammar,
     /// `None` once a token left the grammar (cannot happen through `allowed`).
     state: Option<u32>,
+}
+
+impl GrammarState<'_> {
+    pub fn position(&self) -> GrammarPosition {
+        GrammarPosition(self.state)
+    }
 }
 
 impl TokenConstraint for GrammarState<'_> {

@@ -69,6 +69,69 @@ pub struct Generated {
     pub finish_reason: FinishReason,
 }
 
+/// One generation, a token at a time: the prompt and generated ids (for the repetition penalty) and
+/// the stop rules. Both [`generate`] and the engine's batched decoding step it.
+#[derive(Debug, Clone)]
+pub struct Generation {
+    context: Vec<u32>,
+    ids: Vec<u32>,
+    stop: StopConfig,
+}
+
+impl Generation {
+    pub fn new(prompt_ids: &[u32], stop: StopConfig) -> Self {
+        Self {
+            context: prompt_ids.to_vec(),
+            ids: Vec::new(),
+            stop,
+        }
+    }
+
+    /// The ids generated so far.
+    pub fn ids(&self) -> &[u32] {
+        &self.ids
+    }
+
+    pub fn into_ids(self) -> Vec<u32> {
+        self.ids
+    }
+
+    /// Whether nothing may be generated at all (`max_new_tokens` 0).
+    pub fn is_exhausted(&self) -> bool {
+        self.ids.len() >= self.stop.max_new_tokens
+    }
+
+    /// Samples the next token from `logits`; returns it and, when it ends the generation, why
+    /// (an end-of-sequence id not ignored, or `max_new_tokens` reached).
+    pub fn next_token(
+        &mut self,
+        logits: &mut [f32],
+        sampler: &mut Sampler,
+        constraint: Option<&mut dyn TokenConstraint>,
+    ) -> (u32, Option<FinishReason>) {
+        let vocab = logits.len();
+        let token = match constraint {
+            Some(c) => {
+                let mask = c.allowed(vocab);
+                let token = sampler.sample(logits, &self.context, mask.as_deref());
+                c.advance(token);
+                token
+            }
+            None => sampler.sample(logits, &self.context, None),
+        };
+        self.ids.push(token);
+        self.context.push(token);
+        let finish = if self.stop.eos_token_ids.contains(&token) && !self.stop.ignore_eos {
+            Some(FinishReason::Stop)
+        } else if self.ids.len() >= self.stop.max_new_tokens {
+            Some(FinishReason::Length)
+        } else {
+            None
+        };
+        (token, finish)
+    }
+}
+
 /// Runs the decode loop from the prompt's last logits. `on_token` sees each id as it is chosen and
 /// may break to cancel.
 pub fn generate<D: Decoder>(
@@ -80,40 +143,36 @@ pub fn generate<D: Decoder>(
     mut constraint: Option<&mut dyn TokenConstraint>,
     mut on_token: impl FnMut(u32) -> ControlFlow<()>,
 ) -> Result<Generated, D::Error> {
-    let mut context: Vec<u32> = prompt_ids.to_vec();
-    let mut ids = Vec::new();
+    let mut generation = Generation::new(prompt_ids, stop.clone());
     let mut logits = first_logits;
-    let vocab = logits.len();
-    while ids.len() < stop.max_new_tokens {
-        let mask = constraint.as_mut().and_then(|c| c.allowed(vocab));
-        let token = sampler.sample(&mut logits, &context, mask.as_deref());
-        if let Some(c) = constraint.as_mut() {
-            c.advance(token);
-        }
-        ids.push(token);
-        context.push(token);
+    if generation.is_exhausted() {
+        return Ok(Generated {
+            ids: Vec::new(),
+            finish_reason: FinishReason::Length,
+        });
+    }
+    loop {
+        let (token, finish) = generation.next_token(
+            &mut logits,
+            sampler,
+            constraint
+                .as_mut()
+                .map(|c| &mut **c as &mut dyn TokenConstraint),
+        );
         if on_token(token).is_break() {
             return Ok(Generated {
-                ids,
+                ids: generation.into_ids(),
                 finish_reason: FinishReason::Cancelled,
             });
         }
-        let is_eos = stop.eos_token_ids.contains(&token);
-        if is_eos && !stop.ignore_eos {
+        if let Some(finish_reason) = finish {
             return Ok(Generated {
-                ids,
-                finish_reason: FinishReason::Stop,
+                ids: generation.into_ids(),
+                finish_reason,
             });
-        }
-        if ids.len() == stop.max_new_tokens {
-            break;
         }
         logits = decoder.step(token)?;
     }
-    Ok(Generated {
-        ids,
-        finish_reason: FinishReason::Length,
-    })
 }
 
 #[cfg(test)]

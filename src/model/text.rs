@@ -168,14 +168,8 @@ impl Attention {
         })
     }
 
-    fn forward(
-        &self,
-        x: &Tensor,
-        cos: &Tensor,
-        sin: &Tensor,
-        cache: &mut KvCache,
-        layer: usize,
-    ) -> Result<Tensor> {
+    /// Rotated q and k, and v, each `[b, heads, l, d]` in f32.
+    fn qkv(&self, x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let (b, l, _) = x.dims3()?;
         // Rotary, scores, softmax and the KV cache are f32 whatever the weight dtype: bf16-rounded
         // scores of magnitude ~10 move the softmax by percents.
@@ -190,12 +184,51 @@ impl Attention {
         let v = split(self.v_proj.forward(x)?, self.num_kv_heads)?;
         let q = candle_nn::rotary_emb::rope(&q, cos, sin)?;
         let k = candle_nn::rotary_emb::rope(&k, cos, sin)?;
+        Ok((q, k, v))
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        cache: &mut KvCache,
+        layer: usize,
+    ) -> Result<Tensor> {
+        let (b, l, _) = x.dims3()?;
+        let (q, k, v) = self.qkv(x, cos, sin)?;
         let (k, v) = cache.append(layer, &k, &v)?;
         let out = causal_attention(&q, &k, &v, self.num_heads / self.num_kv_heads)?;
+        self.output(out, b, l, x.dtype())
+    }
+
+    /// One new token for each of several sequences (`x` `[1, B, hidden]`, row i of sequence i with
+    /// cache `caches[i]`): the projections run batched, attention per sequence against its own keys.
+    fn forward_rows(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        caches: &mut [&mut KvCache],
+        layer: usize,
+    ) -> Result<Tensor> {
+        let (b, rows, _) = x.dims3()?;
+        let (q, k, v) = self.qkv(x, cos, sin)?;
+        let n_rep = self.num_heads / self.num_kv_heads;
+        let mut outs = Vec::with_capacity(rows);
+        for (i, cache) in caches.iter_mut().enumerate() {
+            let (ki, vi) = cache.append(layer, &k.narrow(2, i, 1)?, &v.narrow(2, i, 1)?)?;
+            outs.push(causal_attention(&q.narrow(2, i, 1)?, &ki, &vi, n_rep)?);
+        }
+        self.output(Tensor::cat(&outs, 2)?, b, rows, x.dtype())
+    }
+
+    /// `[b, heads, l, d]` back to `[b, l, hidden]` through `o_proj`.
+    fn output(&self, out: Tensor, b: usize, l: usize, dtype: DType) -> Result<Tensor> {
         let out = out
             .transpose(1, 2)?
             .reshape((b, l, self.num_heads * self.head_dim))?
-            .to_dtype(x.dtype())?;
+            .to_dtype(dtype)?;
         self.o_proj.forward(&out)
     }
 }
@@ -267,10 +300,33 @@ impl DecoderLayer {
         cache: &mut KvCache,
         layer: usize,
     ) -> Result<Tensor> {
+        self.around(x, |h| self.self_attn.forward(h, cos, sin, cache, layer))
+    }
+
+    /// [`DecoderLayer::forward`] for one new token of each of several sequences.
+    fn forward_rows(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        caches: &mut [&mut KvCache],
+        layer: usize,
+    ) -> Result<Tensor> {
+        self.around(x, |h| {
+            self.self_attn.forward_rows(h, cos, sin, caches, layer)
+        })
+    }
+
+    /// Norms, residuals and the MLP around an attention.
+    fn around(
+        &self,
+        x: &Tensor,
+        attention: impl FnOnce(&Tensor) -> Result<Tensor>,
+    ) -> Result<Tensor> {
         // The residual stream stays in f32 whatever the weight dtype: in bf16 its rounding at every
         // block is the largest error source, and it costs one conversion per block output.
         let h = self.input_layernorm.forward(x)?;
-        let attn = self.self_attn.forward(&h, cos, sin, cache, layer)?;
+        let attn = attention(&h)?;
         let x = (x + attn.to_dtype(DType::F32)?)?;
         let h = self.post_attention_layernorm.forward(&x)?;
         x + self.mlp.forward(&h)?.to_dtype(DType::F32)?
@@ -362,6 +418,38 @@ impl TextModel {
             x = layer.forward(&x, &cos, &sin, cache, i)?;
         }
         cache.commit(l);
+        self.norm.forward(&x)
+    }
+
+    /// One new token for each of several sequences: `embeds` `[1, B, hidden]`, row i at
+    /// `positions` row i, appended to `caches[i]`. Returns the final-normed hidden states
+    /// `[1, B, hidden]`. The projections and MLPs run as one batched product (the weights are read
+    /// once for all B); attention runs per sequence.
+    pub fn forward_batch(
+        &self,
+        embeds: &Tensor,
+        positions: &Positions3,
+        caches: &mut [&mut KvCache],
+    ) -> Result<Tensor> {
+        let (_, rows, _) = embeds.dims3()?;
+        if positions.len() != rows || caches.len() != rows {
+            candle_core::bail!(
+                "{} positions and {} caches for {rows} rows",
+                positions.len(),
+                caches.len()
+            )
+        }
+        let (cos, sin) = self.rotary.cos_sin(positions, DType::F32, &self.device)?;
+        for cache in caches.iter_mut() {
+            cache.reserve(1);
+        }
+        let mut x = embeds.to_dtype(DType::F32)?;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward_rows(&x, &cos, &sin, caches, i)?;
+        }
+        for cache in caches.iter_mut() {
+            cache.commit(1);
+        }
         self.norm.forward(&x)
     }
 

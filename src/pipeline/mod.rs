@@ -1,6 +1,8 @@
 //! One request, start to finish, on a loaded model: prompt assembly → encoders → prefill → decode
 //! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
 
+mod batch;
+mod decoding;
 mod demo;
 mod error;
 pub mod media;
@@ -17,16 +19,19 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 
+pub use batch::{Sequence, SequenceOutput, SequenceStep};
+pub use decoding::Advanced;
 pub use demo::{DEMO_MODEL_NAME, DEMO_NOTICE};
 pub use error::PipelineError;
 pub use media::{Processors, RequestLimits};
 pub use plan::{PlanOutput, DRIVING_SYSTEM_PROMPT, DRIVING_USER_PROMPT, WAYPOINT_SPACING_S};
 pub use timings::Timings;
 
+use decoding::DecodeState;
+
 use crate::dump::Dump;
 use crate::generate::constraint::{canonical_cot_regex, CompiledGrammar};
-use crate::generate::stream::TextStreamer;
-use crate::generate::{self, FinishReason, Sampler, SamplingParams, StopConfig, Usage};
+use crate::generate::{self, FinishReason, SamplingParams, Usage};
 use crate::model::text::Positions3;
 use crate::model::thinker::Prefill;
 use crate::model::thinker::Thinker;
@@ -188,94 +193,45 @@ impl Pipeline {
         dump: Option<&mut Dump>,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<GenerateOutput, PipelineError> {
-        opts.sampling
-            .validate()
-            .map_err(PipelineError::InvalidRequest)?;
         let Prefilled {
             ids: prompt_ids,
             first_logits,
             mut cache,
             rope_delta,
             start,
-            mut timings,
+            timings,
         } = prefilled;
-        let stop = StopConfig {
-            max_new_tokens: opts.max_new_tokens,
-            eos_token_ids: self.eos_token_ids.clone(),
-            ignore_eos: opts.ignore_eos,
-        };
-        let grammar = if constrain_cot {
-            Some(self.cot_grammar()?)
-        } else {
-            None
-        };
-        let mut grammar_state = grammar.map(|g| g.start());
-        let mut sampler = Sampler::new(opts.sampling.clone());
-        let mut streamer = TextStreamer::new();
-        let mut text = String::new();
-        let mut stream_error = None;
-        let mut first_token_at = None;
-        let decode_start = Instant::now();
+        let mut state = DecodeState::new(self, &prompt_ids, opts, constrain_cot)?;
         let mut decoder = self.thinker.decoder(&mut cache, rope_delta);
-        let generated = generate::generate(
-            first_logits,
-            &mut decoder,
-            &prompt_ids,
-            &stop,
-            &mut sampler,
-            grammar_state
-                .as_mut()
-                .map(|g| g as &mut dyn generate::TokenConstraint),
-            |id| {
-                first_token_at.get_or_insert_with(Instant::now);
-                // Every token gives the caller a chance to stop, text or not (ignored EOS ids, bytes
-                // of an unfinished UTF-8 character).
-                if self.eos_token_ids.contains(&id) {
-                    return on_text(POLL);
-                }
-                match streamer.push(&self.tokenizer, id) {
-                    Ok(delta) if !delta.is_empty() => {
-                        text.push_str(&delta);
-                        on_text(&delta)
-                    }
-                    Ok(_) => on_text(POLL),
-                    Err(e) => {
-                        stream_error = Some(e);
-                        ControlFlow::Break(())
-                    }
-                }
-            },
-        )?;
-        if let Some(e) = stream_error {
-            return Err(e.into());
-        }
-        let tail = streamer.flush(&self.tokenizer)?;
-        if !tail.is_empty() {
-            text.push_str(&tail);
-            let _ = on_text(&tail);
+        let mut logits = first_logits;
+        let mut finish = state.is_exhausted().then_some(FinishReason::Length);
+        while finish.is_none() {
+            let step = state.advance(self, &mut logits)?;
+            // Every token gives the caller a chance to stop, text or not (ignored EOS ids, bytes of
+            // an unfinished UTF-8 character).
+            let text = if step.delta.is_empty() {
+                POLL
+            } else {
+                &step.delta
+            };
+            if on_text(text).is_break() {
+                finish = Some(FinishReason::Cancelled);
+            } else if step.finish.is_some() {
+                finish = step.finish;
+            } else {
+                logits = generate::Decoder::step(&mut decoder, step.token)?;
+            }
         }
         if let Some(dump) = dump {
-            let ids: Vec<i64> = generated.ids.iter().map(|&i| i as i64).collect();
+            let ids: Vec<i64> = state.generated_ids().iter().map(|&i| i as i64).collect();
             dump.put_i64("generated_ids", &ids, &[ids.len()])?;
         }
-        let n = generated.ids.len();
-        timings.ttft_ms = first_token_at
-            .map(|t| (t - start).as_secs_f64() * 1e3)
-            .unwrap_or(0.0);
-        let decode_s = decode_start.elapsed().as_secs_f64();
-        timings.decode_tokens_per_s = if n > 1 && decode_s > 0.0 {
-            (n - 1) as f64 / decode_s
-        } else {
-            0.0
-        };
-        timings.total_ms = ms(start);
-        Ok(GenerateOutput {
-            text,
-            finish_reason: generated.finish_reason,
-            usage: Usage::new(prompt_ids.len(), n),
-            timings,
-            generated_ids: generated.ids,
-        })
+        let finish = finish.unwrap_or(FinishReason::Length);
+        let (output, tail) = state.finish(self, prompt_ids.len(), finish, start, timings)?;
+        if !tail.is_empty() {
+            let _ = on_text(&tail);
+        }
+        Ok(output)
     }
 
     /// The token budget, as TGI's validation: the prompt after templating and placeholder expansion

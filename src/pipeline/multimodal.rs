@@ -23,6 +23,18 @@ pub(crate) struct Embeddings {
     pub video: Option<Tensor>,
 }
 
+/// A prompt ready for the decoder: ids (placeholders expanded), their fused embeddings and TMRoPE
+/// positions. What comes before the prefill, for one request or a batched sequence.
+pub(crate) struct PreparedPrompt {
+    pub ids: Vec<u32>,
+    /// `[L, hidden]`.
+    pub embeds: Tensor,
+    pub positions: crate::model::text::Positions3,
+    pub rope_delta: i64,
+    pub start: Instant,
+    pub timings: Timings,
+}
+
 impl Pipeline {
     /// Runs a conversation (any mix and order of text, image, audio and video parts).
     pub fn run(
@@ -32,46 +44,14 @@ impl Pipeline {
         mut dump: Option<&mut Dump>,
         mut on_text: impl FnMut(&str) -> ControlFlow<()>,
     ) -> Result<GenerateOutput, PipelineError> {
-        let start = Instant::now();
-        let mut timings = Timings::default();
-        let media = prepare(conversation, &self.processors, &self.limits, opts)?;
-        let rendered = template::render(conversation, &self.tokenizer.names, true);
-        let ids = self.tokenizer.encode(&rendered)?;
-        let cfg = self.thinker.config();
-        let ids = expand(
-            &ids,
-            &self.tokenizer.special,
-            &media.counts,
-            cfg.position_id_per_seconds,
-            cfg.seconds_per_chunk,
-        )?;
-        self.check_context(ids.len(), opts.generate.max_new_tokens)?;
-        timings.preprocess_ms = ms(start);
-        if let Some(dump) = dump.as_deref_mut() {
-            record_media(dump, &media)?;
-        }
-        let embeddings = self.encode(&media, &mut timings, dump.as_deref_mut())?;
-        let embeds = self.fuse(&ids, &embeddings)?;
-        let video_grids: Vec<[usize; 3]> =
-            media.videos.iter().map(|v| v.input.grid_thw[0]).collect();
-        let spg: Vec<f64> = media.videos.iter().map(|v| v.second_per_grid).collect();
-        let audio_frames: Vec<usize> = media.audios.iter().map(|a| a.n_frames).collect();
-        let image_grids = media
-            .images
-            .as_ref()
-            .map(|i| i.grid_thw.clone())
-            .unwrap_or_default();
-        let (positions, rope_delta) = rope_index(
-            &ids,
-            &self.thinker.rope_tokens(self.tokenizer.special.vision_bos),
-            &RopeInputs {
-                image_grid_thw: &image_grids,
-                video_grid_thw: &video_grids,
-                second_per_grids: &spg,
-                audio_feature_lengths: &audio_frames,
-                use_audio_in_video: media.use_audio_in_video,
-            },
-        )?;
+        let PreparedPrompt {
+            ids,
+            embeds,
+            positions,
+            rope_delta,
+            start,
+            mut timings,
+        } = self.prepare_prompt(conversation, opts, dump.as_deref_mut())?;
         let mut cache = self.thinker.text.new_cache();
         let t = Instant::now();
         let prefill = self.thinker.prefill_interruptible(
@@ -108,6 +88,63 @@ impl Pipeline {
             dump,
             &mut on_text,
         )
+    }
+
+    /// Media → placeholders → token budget → encoders → fused embeddings → TMRoPE positions.
+    pub(crate) fn prepare_prompt(
+        &self,
+        conversation: &Conversation,
+        opts: &RequestOptions,
+        mut dump: Option<&mut Dump>,
+    ) -> Result<PreparedPrompt, PipelineError> {
+        let start = Instant::now();
+        let mut timings = Timings::default();
+        let media = prepare(conversation, &self.processors, &self.limits, opts)?;
+        let rendered = template::render(conversation, &self.tokenizer.names, true);
+        let ids = self.tokenizer.encode(&rendered)?;
+        let cfg = self.thinker.config();
+        let ids = expand(
+            &ids,
+            &self.tokenizer.special,
+            &media.counts,
+            cfg.position_id_per_seconds,
+            cfg.seconds_per_chunk,
+        )?;
+        self.check_context(ids.len(), opts.generate.max_new_tokens)?;
+        timings.preprocess_ms = ms(start);
+        if let Some(dump) = dump.as_deref_mut() {
+            record_media(dump, &media)?;
+        }
+        let embeddings = self.encode(&media, &mut timings, dump)?;
+        let embeds = self.fuse(&ids, &embeddings)?;
+        let video_grids: Vec<[usize; 3]> =
+            media.videos.iter().map(|v| v.input.grid_thw[0]).collect();
+        let spg: Vec<f64> = media.videos.iter().map(|v| v.second_per_grid).collect();
+        let audio_frames: Vec<usize> = media.audios.iter().map(|a| a.n_frames).collect();
+        let image_grids = media
+            .images
+            .as_ref()
+            .map(|i| i.grid_thw.clone())
+            .unwrap_or_default();
+        let (positions, rope_delta) = rope_index(
+            &ids,
+            &self.thinker.rope_tokens(self.tokenizer.special.vision_bos),
+            &RopeInputs {
+                image_grid_thw: &image_grids,
+                video_grid_thw: &video_grids,
+                second_per_grids: &spg,
+                audio_feature_lengths: &audio_frames,
+                use_audio_in_video: media.use_audio_in_video,
+            },
+        )?;
+        Ok(PreparedPrompt {
+            ids,
+            embeds,
+            positions,
+            rope_delta,
+            start,
+            timings,
+        })
     }
 
     pub(crate) fn encode(

@@ -144,7 +144,7 @@ impl Pipeline {
     }
 }
 
-fn origin(audio: &AudioInput) -> String {
+pub(crate) fn origin(audio: &AudioInput) -> String {
     match audio {
         AudioInput::Wav(m) | AudioInput::Pcm { media: m, .. } => m.origin.clone(),
         AudioInput::Samples(_) => "audio".into(),

@@ -1,0 +1,285 @@
+//! Continuous batching on the worker thread (as TGI's and vLLM's schedulers, at CPU scale): requests
+//! join and leave between steps. Each iteration admits what the queue holds (up to
+//! `max_batch_size` sequences and the KV budget), prefills one chunk of the oldest sequence still
+//! in its prefill — so a new request stalls the running streams by at most one chunk — then decodes
+//! one token for every prefilled sequence in a single batched forward. Cancellation, deadlines and
+//! stop rules are checked per sequence at every step; a session step (WebSocket) runs whole between
+//! two iterations.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::time::Instant;
+
+use super::backend::{Backend, SequenceId, StepToken};
+use super::error::EngineError;
+use super::task::{Event, Job, Task};
+use super::worker::{cancelled, finish, panic_message, run_job, Output};
+use super::{EngineConfig, Shared};
+use crate::generate::FinishReason;
+use crate::pipeline::PipelineError;
+
+/// A job being served as a sequence.
+struct Running {
+    job: Job,
+    id: SequenceId,
+    kv_bytes: usize,
+    prefilled: bool,
+    first_token: bool,
+    started: Instant,
+    /// Tokens generated so far (for the metrics when it ends early).
+    tokens: usize,
+}
+
+pub(super) fn run<B: Backend>(shared: &Shared, backend: &mut B, config: &EngineConfig) {
+    let max_batch = config.max_batch_size.max(1);
+    let kv_budget = config.kv_cache_bytes.unwrap_or(usize::MAX);
+    let mut running: Vec<Running> = Vec::new();
+    // Prepared sequences waiting for KV room, oldest first.
+    let mut waiting: Vec<Running> = Vec::new();
+    let mut next_id: SequenceId = 0;
+    loop {
+        let room = max_batch.saturating_sub(running.len() + waiting.len());
+        let jobs = if running.is_empty() && waiting.is_empty() {
+            match shared.queue.pop_batch(1) {
+                Some(jobs) => jobs,
+                None => break,
+            }
+        } else if room > 0 {
+            shared.queue.try_pop_batch(room)
+        } else {
+            Vec::new()
+        };
+        for job in jobs {
+            if let Task::Session(_) = job.task {
+                run_job(shared, backend, job);
+                continue;
+            }
+            next_id += 1;
+            if let Some(r) = start(shared, backend, job, next_id) {
+                waiting.push(r);
+            }
+        }
+        admit(&mut running, &mut waiting, kv_budget);
+        stop_cancelled(shared, backend, &mut running);
+        stop_cancelled(shared, backend, &mut waiting);
+        if let Some(pos) = running.iter().position(|r| !r.prefilled) {
+            if let Err(e) = prefill(backend, &mut running[pos]) {
+                let r = running.remove(pos);
+                end(shared, backend, r, Err(e));
+            }
+        }
+        decode(shared, backend, &mut running);
+    }
+}
+
+/// Prepares a job's sequence (media, encoders, prompt); `None` when it was answered already.
+fn start<B: Backend>(
+    shared: &Shared,
+    backend: &mut B,
+    job: Job,
+    id: SequenceId,
+) -> Option<Running> {
+    let started = Instant::now();
+    shared
+        .metrics
+        .queue_wait
+        .record((started - job.submitted_at).as_secs_f64());
+    if let Some(reason) = job.stop_reason(started) {
+        finish(shared, &job, Err(cancelled(reason)), started);
+        return None;
+    }
+    let _ = job.events.send(Event::Started);
+    let Some(batcher) = backend.batcher() else {
+        run_job(shared, backend, job);
+        return None;
+    };
+    match guarded(|| batcher.start(id, &job.task)) {
+        Ok(()) => {
+            let kv_bytes = batcher.kv_bytes(id);
+            shared.add_running(&job.cancel);
+            shared.metrics.in_flight.increment(1.0);
+            Some(Running {
+                job,
+                id,
+                kv_bytes,
+                prefilled: false,
+                first_token: false,
+                started,
+                tokens: 0,
+            })
+        }
+        Err(e) => {
+            batcher.discard(id);
+            finish(shared, &job, Err(e), started);
+            None
+        }
+    }
+}
+
+/// Moves waiting sequences into the batch, oldest first, while their KV reservations fit (one
+/// always may, so that a sequence larger than the whole budget still runs, alone).
+fn admit(running: &mut Vec<Running>, waiting: &mut Vec<Running>, kv_budget: usize) {
+    let mut used: usize = running.iter().map(|r| r.kv_bytes).sum();
+    while let Some(next) = waiting.first() {
+        if !running.is_empty() && used.saturating_add(next.kv_bytes) > kv_budget {
+            break;
+        }
+        used = used.saturating_add(next.kv_bytes);
+        running.push(waiting.remove(0));
+    }
+}
+
+/// Ends the sequences whose caller left, whose deadline passed or that were cancelled.
+fn stop_cancelled<B: Backend>(shared: &Shared, backend: &mut B, set: &mut Vec<Running>) {
+    let now = Instant::now();
+    let mut i = 0;
+    while i < set.len() {
+        match set[i].job.stop_reason(now) {
+            Some(reason) => {
+                let r = set.remove(i);
+                end(shared, backend, r, Err(cancelled(reason)));
+            }
+            None => i += 1,
+        }
+    }
+}
+
+/// One prefill chunk of `r`.
+fn prefill<B: Backend>(backend: &mut B, r: &mut Running) -> Result<(), EngineError> {
+    if let Some(batcher) = backend.batcher() {
+        r.prefilled = guarded(|| batcher.prefill(r.id))?;
+    }
+    Ok(())
+}
+
+/// One batched decode step over every prefilled sequence.
+fn decode<B: Backend>(shared: &Shared, backend: &mut B, running: &mut Vec<Running>) {
+    let ids: Vec<SequenceId> = running
+        .iter()
+        .filter(|r| r.prefilled)
+        .map(|r| r.id)
+        .collect();
+    if ids.is_empty() {
+        return;
+    }
+    let Some(batcher) = backend.batcher() else {
+        return;
+    };
+    shared.metrics.decode_batch.record(ids.len() as f64);
+    let steps = match guarded(|| batcher.decode(&ids)) {
+        Ok(steps) => steps,
+        Err(e) => {
+            // The batched forward failed (or panicked): every sequence in it fails.
+            let message = e.to_string();
+            let (failed, kept): (Vec<Running>, Vec<Running>) = std::mem::take(running)
+                .into_iter()
+                .partition(|r| ids.contains(&r.id));
+            *running = kept;
+            for r in failed {
+                end(shared, backend, r, Err(step_error(&e, &message)));
+            }
+            return;
+        }
+    };
+    let mut finished = Vec::new();
+    for (id, step) in ids.iter().zip(steps) {
+        let Some(r) = running.iter_mut().find(|r| r.id == *id) else {
+            continue;
+        };
+        match step {
+            Ok(StepToken { delta, finish }) => {
+                r.tokens += 1;
+                if !delta.is_empty() {
+                    if !r.first_token {
+                        r.first_token = true;
+                        shared
+                            .metrics
+                            .ttft
+                            .record(r.job.submitted_at.elapsed().as_secs_f64());
+                    }
+                    if r.job.events.send(Event::Token(delta)).is_err() {
+                        r.job.cancel.cancel(super::CancelReason::ClientGone);
+                    }
+                }
+                if let Some(reason) = finish {
+                    finished.push((*id, Ok(reason)));
+                }
+            }
+            Err(e) => finished.push((*id, Err(EngineError::from(e)))),
+        }
+    }
+    for (id, outcome) in finished {
+        let Some(pos) = running.iter().position(|r| r.id == id) else {
+            continue;
+        };
+        let r = running.remove(pos);
+        match outcome {
+            Ok(reason) => complete(shared, backend, r, reason),
+            Err(e) => end(shared, backend, r, Err(e)),
+        }
+    }
+}
+
+/// The error each sequence of a failed step gets.
+fn step_error(e: &EngineError, message: &str) -> EngineError {
+    match e {
+        EngineError::Panicked(_) => EngineError::Panicked(message.to_string()),
+        _ => EngineError::from(PipelineError::InvalidRequest(format!(
+            "batched decode step failed: {message}"
+        ))),
+    }
+}
+
+/// A sequence that reached its end: its completion, and the streamer's last text as a token.
+fn complete<B: Backend>(shared: &Shared, backend: &mut B, r: Running, reason: FinishReason) {
+    let Some(batcher) = backend.batcher() else {
+        return;
+    };
+    let result = guarded(|| batcher.finish(r.id, reason));
+    let result = match result {
+        Ok((completion, tail)) => {
+            if !tail.is_empty() {
+                let _ = r.job.events.send(Event::Token(tail));
+            }
+            shared
+                .metrics
+                .generated_tokens
+                .increment(completion.generation.usage.completion_tokens as u64);
+            Ok(Output::Completion(Box::new(completion)))
+        }
+        Err(e) => Err(e),
+    };
+    retire(shared, &r);
+    finish(shared, &r.job, result, r.started);
+}
+
+/// A sequence stopped without a completion (cancelled, failed).
+fn end<B: Backend>(
+    shared: &Shared,
+    backend: &mut B,
+    r: Running,
+    result: Result<Output, EngineError>,
+) {
+    if let Some(batcher) = backend.batcher() {
+        batcher.discard(r.id);
+    }
+    shared.metrics.generated_tokens.increment(r.tokens as u64);
+    retire(shared, &r);
+    finish(shared, &r.job, result, r.started);
+}
+
+fn retire(shared: &Shared, r: &Running) {
+    shared.metrics.in_flight.decrement(1.0);
+    shared.remove_running(&r.job.cancel);
+}
+
+/// Runs a backend call, containing a panic as that call's error.
+fn guarded<T>(f: impl FnOnce() -> Result<T, PipelineError>) -> Result<T, EngineError> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(result) => result.map_err(EngineError::from),
+        Err(payload) => {
+            let message = panic_message(&*payload);
+            tracing::error!(panic = %message, "a request panicked in the model worker; contained");
+            Err(EngineError::Panicked(message))
+        }
+    }
+}
