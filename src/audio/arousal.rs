@@ -9,13 +9,16 @@
 //! Features (all over the whole clip):
 //! - R: mean frame RMS (32 ms frames, silence included, as librosa's `feature.rms(...).mean()`);
 //! - F: mean YIN F0 over voiced frames ([`super::pitch`]); a clip with no voiced frame has F = lo;
-//! - T: tempo from the onset-strength autocorrelation ([`super::onset`]); none found: T = lo;
+//! - T: the speaking rate as beats per minute, one beat per two syllable nuclei
+//!   ([`super::speech_rate`]); no nucleus found: T = lo. A beat tracker on the onset envelope
+//!   ([`super::onset`]) jumps between octaves on a few seconds of speech and barely follows a time
+//!   stretch; the syllable rate does (docs/arousal.md has both measured on stretched speech);
 //! - C: mean magnitude-weighted spectral centroid over non-silent frames.
 
 use serde::{Deserialize, Serialize};
 
-use super::onset::{estimate_tempo, TempoConfig};
 use super::pitch::{yin_track, YinConfig};
+use super::speech_rate::{speech_rate, SpeechRateConfig};
 use super::stft::{frame_rms, Framing, Spectrogram};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -54,7 +57,7 @@ impl FeatureRange {
 /// The normalisation ranges. Defaults are chosen for speech:
 /// - `rms`: 0 … 0.2 full scale (speech at −20 dBFS RMS sits at 0.5, the sigmoid's steep part);
 /// - `f0_hz`: 60 … 400 Hz (low male to high female/child voices);
-/// - `tempo_bpm`: 60 … 200 BPM (syllable-onset rates of slow to fast speech);
+/// - `tempo_bpm`: 60 … 200 BPM (120–400 syllables a minute: slow to fast speech);
 /// - `centroid_hz`: 0 … 4000 Hz (the band where speech energy lies).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ArousalRanges {
@@ -112,7 +115,8 @@ pub struct ArousalReport {
     /// Mean F0 of voiced frames; 0 when no frame is voiced.
     pub f0_hz: f64,
     pub voiced_fraction: f64,
-    /// 0 when no tempo could be found.
+    /// Speaking rate in beats per minute (one beat per two syllable nuclei, see
+    /// [`super::speech_rate`]); 0 when no nucleus was found.
     pub tempo_bpm: f64,
     pub spectral_centroid_hz: f64,
     pub normalised: NormalisedFeatures,
@@ -172,7 +176,9 @@ pub fn acoustic_arousal(
         voiced.len() as f64 / track.len() as f64
     };
 
-    let tempo_bpm = estimate_tempo(samples, sample_rate_hz, &TempoConfig::default()).unwrap_or(0.0);
+    let tempo_bpm = speech_rate(samples, sample_rate_hz, &SpeechRateConfig::default())
+        .tempo_bpm()
+        .unwrap_or(0.0);
     let spectral_centroid_hz = mean_centroid(samples, sample_rate_hz, framing, &rms);
 
     let or_lo = |x: f64, r: FeatureRange| if x > 0.0 { x } else { r.lo };

@@ -3,10 +3,12 @@
 
 pub mod arousal;
 pub mod augment;
+pub mod limiter;
 pub mod mel;
 pub mod onset;
 pub mod pitch;
 pub mod resample;
+pub mod speech_rate;
 pub mod stft;
 pub mod stretch;
 pub mod wav;

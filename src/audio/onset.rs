@@ -2,6 +2,10 @@
 //! spectral flux of the log-compressed magnitude spectrogram (half-wave rectified, averaged over bins),
 //! then the autocorrelation of the envelope weighted by a log-normal prior on BPM centred at 120 BPM
 //! (librosa's `start_bpm = 120`, `std_bpm = 1` octave), peak refined by a parabola.
+//!
+//! Suited to music and other steady pulses. The arousal's tempo of speech is the syllable rate
+//! ([`super::speech_rate`]) instead: on a few seconds of speech this estimator jumps between octaves
+//! (docs/arousal.md, measured with `examples/arousal_study.rs`).
 
 use super::stft::{Framing, Spectrogram};
 

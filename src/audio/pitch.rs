@@ -28,15 +28,51 @@ impl Default for YinConfig {
     }
 }
 
+impl YinConfig {
+    /// Where [`yin_track`]'s frames lie: the centre of frame 0 and the hop, in seconds (frame `k`
+    /// is centred at `first_centre_s + k·hop_s`).
+    pub fn frame_times(&self, sample_rate_hz: u32) -> (f64, f64) {
+        let sr = sample_rate_hz as f64;
+        let layout = FrameLayout::new(self, sr);
+        (layout.frame_len as f64 / 2.0 / sr, layout.hop as f64 / sr)
+    }
+}
+
+/// Lag range, frame length and hop of a track, in samples.
+struct FrameLayout {
+    tau_min: usize,
+    tau_max: usize,
+    window: usize,
+    frame_len: usize,
+    hop: usize,
+}
+
+impl FrameLayout {
+    fn new(cfg: &YinConfig, sr: f64) -> Self {
+        let tau_min = ((sr / cfg.fmax_hz).floor() as usize).max(2);
+        let tau_max = (sr / cfg.fmin_hz).ceil() as usize;
+        // One period of the lowest pitch per window, as YIN's integration window.
+        let window = tau_max;
+        Self {
+            tau_min,
+            tau_max,
+            window,
+            frame_len: window + tau_max + 1,
+            hop: ((sr * cfg.hop_s).round() as usize).max(1),
+        }
+    }
+}
+
 /// Per-frame F0 in Hz (`None` for unvoiced frames).
 pub fn yin_track(samples: &[f32], sample_rate_hz: u32, cfg: &YinConfig) -> Vec<Option<f64>> {
     let sr = sample_rate_hz as f64;
-    let tau_min = ((sr / cfg.fmax_hz).floor() as usize).max(2);
-    let tau_max = (sr / cfg.fmin_hz).ceil() as usize;
-    // One period of the lowest pitch per window, as YIN's integration window.
-    let window = tau_max;
-    let frame_len = window + tau_max + 1;
-    let hop = ((sr * cfg.hop_s).round() as usize).max(1);
+    let FrameLayout {
+        tau_min,
+        tau_max,
+        window,
+        frame_len,
+        hop,
+    } = FrameLayout::new(cfg, sr);
     if samples.len() < frame_len || tau_min >= tau_max {
         return Vec::new();
     }

@@ -7,7 +7,7 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use crate::audio::arousal::{acoustic_arousal, ArousalRanges};
-use crate::audio::augment::{make_variant, VariantParams};
+use crate::audio::augment::{make_variant, Variant, VariantParams};
 use crate::audio::wav::{read_wav_file, write_wav_f32, AudioClip, AudioLimits};
 use crate::plan::Emotion;
 
@@ -58,14 +58,30 @@ pub fn run(args: AugmentArgs) -> anyhow::Result<()> {
     let before = acoustic_arousal(&clip.samples, clip.sample_rate_hz, &ranges, "input")?;
     let after = acoustic_arousal(&out.samples, out.sample_rate_hz, &ranges, "variant")?;
     eprintln!(
-        "{}: tempo ×{:.3}, {:+.2} semitones, {:+.2} dB (applied {:+.2} dB); acoustic arousal {:.3} → {:.3}",
+        "{}: {}; acoustic arousal {:.3} → {:.3}",
         args.out.display(),
-        params.tempo,
-        params.semitones,
-        params.gain_db,
-        variant.applied_gain_db,
+        describe(&variant),
         before.arousal,
         after.arousal
     );
     Ok(())
+}
+
+/// What a variant asked for and what it got, e.g. "tempo ×1.250, +3.00 semitones, +4.00 dB asked:
+/// gain +4.00 dB, limiter −2.1 dB on 3.4 % of samples (by 0.1 dB or more), RMS +3.62 dB".
+pub fn describe(v: &Variant) -> String {
+    let p = &v.params;
+    let limiting = if v.limiting_db > 0.0 {
+        format!(
+            "limiter −{:.1} dB on {:.1} % of samples",
+            v.limiting_db,
+            100.0 * v.limited_fraction
+        )
+    } else {
+        "no limiting".to_string()
+    };
+    format!(
+        "tempo ×{:.3}, {:+.2} semitones, {:+.2} dB asked: gain {:+.2} dB, {limiting}, RMS {:+.2} dB",
+        p.tempo, p.semitones, p.gain_db, v.applied_gain_db, v.rms_change_db
+    )
 }
