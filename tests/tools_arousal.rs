@@ -1,15 +1,21 @@
-//! Acoustic arousal features on synthetic signals, and the ordering of emotional variants on
-//! committed espeak-ng speech (tests/fixtures/tools/README.md).
+//! Acoustic arousal features on synthetic signals; the tempo (syllable rate) of synthetic and
+//! espeak-ng speech under time stretching; the ordering of emotional variants on every committed
+//! espeak-ng command (tests/fixtures/tools/README.md).
 
 #[allow(unused_imports)] // tests/common re-exports helpers this test does not use
 mod common;
 
 use echovla::audio::arousal::{
-    acoustic_arousal, arousal_from_features, ArousalRanges, FeatureRange,
+    acoustic_arousal, arousal_from_features, ArousalRanges, ArousalReport, FeatureRange,
 };
 use echovla::audio::augment::{make_variant, VariantParams};
+use echovla::audio::speech_rate::{speech_rate, SpeechRateConfig};
+use echovla::audio::stretch::{change_tempo_and_pitch, WsolaConfig};
 use echovla::audio::wav::{read_wav_file, AudioLimits};
 use echovla::plan::Emotion;
+use proptest::prelude::*;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 
 const SR: u32 = 16_000;
 
@@ -68,25 +74,6 @@ fn centroid_of_a_known_spectrum() {
 }
 
 #[test]
-fn tempo_of_a_120_bpm_click_track() {
-    let x = synth(12.0, |t| {
-        let phase = t % 0.5; // a click every 0.5 s
-        if phase < 0.01 {
-            0.8 * sine(1000.0, phase) * (-phase / 0.0025).exp()
-        } else {
-            0.0
-        }
-    });
-    let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "clicks").expect("valid audio");
-    eprintln!("tempo of the 120 BPM click track: {:.2} BPM", r.tempo_bpm);
-    assert!(
-        (r.tempo_bpm - 120.0).abs() / 120.0 < 0.03,
-        "{}",
-        r.tempo_bpm
-    );
-}
-
-#[test]
 fn rms_and_the_formula() {
     let x = synth(1.0, |t| 0.1 * sine(440.0, t));
     let r = acoustic_arousal(&x, SR, &ArousalRanges::default(), "sine").expect("valid audio");
@@ -107,28 +94,159 @@ fn rms_and_the_formula() {
     assert_eq!(louder.ranges.rms, FeatureRange::new(0.0, 0.05));
 }
 
+/// The committed espeak-ng commands: two in tools/, ten in tools/commands/ (make_commands.sh).
+const COMMANDS: [&str; 12] = [
+    "turn_left_speed_up",
+    "pull_over",
+    "commands/change_lane",
+    "commands/slow_down_cyclist",
+    "commands/second_exit",
+    "commands/stop_at_light",
+    "commands/follow_car",
+    "commands/turn_right_bus_stop",
+    "commands/keep_straight",
+    "commands/overtake_truck",
+    "commands/merge_highway",
+    "commands/park_left",
+];
+
+fn command(name: &str) -> Vec<f32> {
+    let clip = read_wav_file(
+        &common::fixture(&format!("tools/{name}.wav")),
+        &AudioLimits::default(),
+    )
+    .expect("committed fixture");
+    assert_eq!(clip.sample_rate_hz, SR, "{name}");
+    clip.samples
+}
+
+fn score(samples: &[f32], origin: &str) -> ArousalReport {
+    acoustic_arousal(samples, SR, &ArousalRanges::default(), origin).expect("valid audio")
+}
+
+/// Speech-like audio from `seed`: `n` syllables, each an optional unvoiced onset (a noise burst) and
+/// a voiced nucleus (a harmonic tone with a falling F0 under a smooth envelope), with short gaps
+/// and now and then a pause; 150 ms of silence on either side. Returns the samples, the number of
+/// syllables and the time from the first sound to the last.
+fn synthetic_speech(seed: u64) -> (Vec<f32>, usize, f64) {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let n = rng.random_range(5..=12);
+    let f0_start = rng.random_range(100.0..220.0);
+    let mut x = vec![0.0f32; (0.15 * SR as f64) as usize];
+    for k in 0..n {
+        if rng.random_bool(0.6) {
+            let len = (rng.random_range(0.03..0.07) * SR as f64) as usize;
+            let level = rng.random_range(0.02..0.05);
+            x.extend((0..len).map(|_| (level * rng.random_range(-1.0..1.0)) as f32));
+        }
+        let len = (rng.random_range(0.10..0.20) * SR as f64) as usize;
+        let level = rng.random_range(0.2..0.35);
+        let f0 = f0_start * (1.0 - 0.2 * k as f64 / n as f64);
+        let mut phase = 0.0f64;
+        x.extend((0..len).map(|j| {
+            phase += 2.0 * std::f64::consts::PI * f0 / SR as f64;
+            let envelope = (std::f64::consts::PI * j as f64 / len as f64)
+                .sin()
+                .powf(0.7);
+            let tone: f64 = (1..=8).map(|h| (h as f64 * phase).sin() / h as f64).sum();
+            (level * envelope * tone / 2.0) as f32
+        }));
+        if k + 1 < n {
+            let gap = if rng.random_bool(0.15) {
+                rng.random_range(0.2..0.35)
+            } else {
+                rng.random_range(0.02..0.06)
+            };
+            x.extend(std::iter::repeat_n(0.0, (gap * SR as f64) as usize));
+        }
+    }
+    let sounding_s = x.len() as f64 / SR as f64 - 0.15;
+    x.extend(std::iter::repeat_n(0.0, (0.15 * SR as f64) as usize));
+    (x, n, sounding_s)
+}
+
+fn tempo_bpm(samples: &[f32]) -> f64 {
+    speech_rate(samples, SR, &SpeechRateConfig::default())
+        .tempo_bpm()
+        .expect("speech has syllable nuclei")
+}
+
 #[test]
-fn variants_are_ordered_on_recorded_speech() {
-    for name in ["turn_left_speed_up.wav", "pull_over.wav"] {
-        let clip = read_wav_file(
-            &common::fixture(&format!("tools/{name}")),
-            &AudioLimits::default(),
-        )
-        .expect("committed fixture");
-        let ranges = ArousalRanges::default();
-        let score = |samples: &[f32]| {
-            acoustic_arousal(samples, clip.sample_rate_hz, &ranges, name).expect("valid audio")
-        };
-        let original = score(&clip.samples);
+fn tempo_counts_the_syllables_of_synthetic_speech() {
+    for seed in 0..8 {
+        let (x, n, sounding_s) = synthetic_speech(seed);
+        let rate = speech_rate(&x, SR, &SpeechRateConfig::default());
+        assert_eq!(rate.nuclei_s.len(), n, "seed {seed}: {:?}", rate.nuclei_s);
+        // The speaking span is the sound from the first onset to the last nucleus, within about a
+        // window (the intensity threshold sits 25 dB down the envelope's slopes).
+        assert!(
+            (rate.speaking_s - sounding_s).abs() < 0.06,
+            "seed {seed}: {} vs {sounding_s}",
+            rate.speaking_s
+        );
+        // One beat per two syllables: the arousal reports the same tempo.
+        let bpm = 60.0 * n as f64 / rate.speaking_s / 2.0;
+        let report = score(&x, "synthetic");
+        assert!(
+            (report.tempo_bpm - bpm).abs() < 1e-9,
+            "{} vs {bpm}",
+            report.tempo_bpm
+        );
+    }
+}
+
+/// How far the tempo of `x` stretched to go `r` times as fast is from `r` times its tempo.
+fn stretched_tempo_ratio(x: &[f32], r: f64) -> f64 {
+    let y = change_tempo_and_pitch(x, SR, r, 1.0, &WsolaConfig::default());
+    tempo_bpm(&y) / tempo_bpm(x) / r
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    #[test]
+    fn stretching_synthetic_speech_scales_its_tempo(seed in 0u64..1000, r in 0.7f64..=1.4) {
+        let (x, _, _) = synthetic_speech(seed);
+        let q = stretched_tempo_ratio(&x, r);
+        prop_assert!((q - 1.0).abs() <= 0.2, "seed {seed}, r {r}: measured/expected {q}");
+    }
+
+    #[test]
+    fn stretching_a_command_scales_its_tempo(index in 0usize..COMMANDS.len(), r in 0.7f64..=1.4) {
+        let name = COMMANDS[index];
+        let q = stretched_tempo_ratio(&command(name), r);
+        prop_assert!((q - 1.0).abs() <= 0.2, "{name}, r {r}: measured/expected {q}");
+    }
+}
+
+#[test]
+fn stretching_to_the_ends_of_the_range_scales_the_tempo() {
+    // The property test draws r at random; the two ends, where counts are most at risk, always.
+    for name in COMMANDS {
+        let x = command(name);
+        for r in [0.7, 1.4] {
+            let q = stretched_tempo_ratio(&x, r);
+            eprintln!("{name}: r {r}: measured/expected tempo {q:.3}");
+            assert!((q - 1.0).abs() <= 0.2, "{name}, r {r}: {q}");
+        }
+    }
+}
+
+#[test]
+fn variants_are_ordered_on_every_command() {
+    for name in COMMANDS {
+        let x = command(name);
+        let original = score(&x, name);
         let variant = |e: Emotion| {
             let params = VariantParams::for_emotion(e).expect("urgent and hesitant have variants");
-            make_variant(&clip.samples, clip.sample_rate_hz, params).expect("valid audio")
+            make_variant(&x, SR, params).expect("valid audio")
         };
         let (urgent, hesitant) = (variant(Emotion::Urgent), variant(Emotion::Hesitant));
-        let (u, h) = (score(&urgent.samples), score(&hesitant.samples));
+        let (u, h) = (score(&urgent.samples, name), score(&hesitant.samples, name));
+        let tempo_ratio = u.tempo_bpm / original.tempo_bpm;
         eprintln!(
-            "{name}: hesitant {:.3} < original {:.3} < urgent {:.3}",
-            h.arousal, original.arousal, u.arousal
+            "{name}: arousal hesitant {:.3} < original {:.3} < urgent {:.3}; urgent/original tempo {tempo_ratio:.2}; urgent RMS {:+.2} dB",
+            h.arousal, original.arousal, u.arousal, urgent.rms_change_db
         );
         assert!(
             u.arousal > original.arousal,
@@ -138,8 +256,12 @@ fn variants_are_ordered_on_recorded_speech() {
             h.arousal < original.arousal,
             "{name}: hesitant {h:?} vs {original:?}"
         );
+        assert!(
+            (1.0..=1.56).contains(&tempo_ratio),
+            "{name}: urgent/original tempo {tempo_ratio}"
+        );
         // Tempo and pitch change independently: the length follows the tempo, F0 the semitones.
-        let len = clip.samples.len() as f64;
+        let len = x.len() as f64;
         for (v, report) in [(&urgent, &u), (&hesitant, &h)] {
             let expected_len = len / v.params.tempo;
             assert!((v.samples.len() as f64 - expected_len).abs() / expected_len < 0.01);
@@ -148,6 +270,13 @@ fn variants_are_ordered_on_recorded_speech() {
             assert!(
                 (ratio / expected - 1.0).abs() < 0.03,
                 "{name}: F0 ratio {ratio} vs {expected}"
+            );
+            // The energy change is kept: the limiter takes off peaks, not the level.
+            assert!(
+                (v.rms_change_db - v.params.gain_db).abs() < 1.0,
+                "{name}: asked {:+.2} dB, got RMS {:+.2} dB",
+                v.params.gain_db,
+                v.rms_change_db
             );
         }
     }
