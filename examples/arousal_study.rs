@@ -87,7 +87,7 @@ fn main() -> anyhow::Result<()> {
         };
         let (h, u) = (variant(Emotion::Hesitant)?, variant(Emotion::Urgent)?);
         let reports = [score(&h)?, score(x)?, score(&u)?];
-        // The same features with the onset tracker's tempo: the arousal before this change.
+        // The same variants and features with the onset tracker's tempo as T.
         let before: Vec<(f64, f64)> = [&h[..], &x[..], &u[..]]
             .iter()
             .zip(&reports)

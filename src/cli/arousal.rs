@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 
 use crate::audio::arousal::{acoustic_arousal, ArousalRanges, ArousalReport, FeatureRange};
+use crate::audio::speech_rate::SpeechRateConfig;
 use crate::audio::wav::{read_wav_file, AudioLimits};
 
 #[derive(Debug, clap::Args)]
@@ -21,7 +22,8 @@ pub struct ArousalArgs {
     /// Normalisation range of F0 in Hz (default 60,400).
     #[arg(long, value_parser = parse_range)]
     pub f0_range: Option<FeatureRange>,
-    /// Normalisation range of the tempo in BPM (default 60,200).
+    /// Normalisation range of the tempo in BPM: the speaking rate, one beat per two syllable
+    /// nuclei (default 60,200).
     #[arg(long, value_parser = parse_range)]
     pub tempo_range: Option<FeatureRange>,
     /// Normalisation range of the spectral centroid in Hz (default 0,4000).
@@ -73,7 +75,7 @@ pub fn run(args: ArousalArgs) -> anyhow::Result<()> {
 pub fn describe(r: &ArousalReport) -> String {
     let n = &r.normalised;
     format!(
-        "acoustic arousal: {:.3}\n  mean RMS energy:   {:.4} (normalised {:.3})\n  F0:                {:.1} Hz, {:.0}% of frames voiced (normalised {:.3})\n  tempo:             {:.1} BPM (normalised {:.3})\n  spectral centroid: {:.0} Hz (normalised {:.3})\n",
+        "acoustic arousal: {:.3}\n  mean RMS energy:   {:.4} (normalised {:.3})\n  F0:                {:.1} Hz, {:.0}% of frames voiced (normalised {:.3})\n  tempo:             {:.1} BPM, {:.2} syllables/s (normalised {:.3})\n  spectral centroid: {:.0} Hz (normalised {:.3})\n",
         r.arousal,
         r.rms_energy,
         n.rms,
@@ -81,6 +83,7 @@ pub fn describe(r: &ArousalReport) -> String {
         100.0 * r.voiced_fraction,
         n.f0,
         r.tempo_bpm,
+        r.tempo_bpm / 60.0 * SpeechRateConfig::default().syllables_per_beat,
         n.tempo,
         r.spectral_centroid_hz,
         n.centroid
