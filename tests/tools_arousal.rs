@@ -281,3 +281,23 @@ fn variants_are_ordered_on_every_command() {
         }
     }
 }
+
+#[test]
+fn augment_reports_what_it_applied() {
+    let x = command("pull_over");
+    let params = VariantParams::for_emotion(Emotion::Urgent).expect("urgent has a variant");
+    let v = make_variant(&x, SR, params).expect("valid audio");
+    let line = echovla::cli::augment::describe(&v);
+    eprintln!("{line}");
+    // pull_over peaks near full scale: the +4 dB is kept and the limiter takes the peaks down.
+    assert!(v.limiting_db > 0.5, "{line}");
+    assert!(
+        line.starts_with("tempo ×1.250, +3.00 semitones, +4.00 dB asked: gain +4.00 dB, limiter −"),
+        "{line}"
+    );
+    assert!(
+        line.ends_with(&format!("RMS {:+.2} dB", v.rms_change_db)),
+        "{line}"
+    );
+    assert!(v.rms_change_db > 3.0, "{line}");
+}

@@ -174,6 +174,46 @@ mod tests {
         assert_eq!(&x[..7000], &original[..7000]);
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        /// Any signal at any gain: nothing over the ceiling, and samples far from every peak
+        /// unchanged.
+        #[test]
+        fn nothing_gets_through(
+            seed in 0u64..u64::MAX,
+            gain in 0.5f32..8.0,
+            peaks in 1usize..6,
+        ) {
+            let sr = 16_000;
+            let mut state = seed | 1;
+            let mut next = || {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 11) as f32 / (1u64 << 53) as f32
+            };
+            let mut x: Vec<f32> = (0..8000).map(|_| gain * 0.3 * (2.0 * next() - 1.0)).collect();
+            let mut loud = Vec::new();
+            for _ in 0..peaks {
+                let at = (next() * 7900.0) as usize;
+                loud.push(at);
+                x[at..at + 100].iter_mut().for_each(|v| *v *= 3.0);
+            }
+            let original = x.clone();
+            let cfg = LimiterConfig::default();
+            limit(&mut x, sr, &cfg);
+            proptest::prop_assert!(x.iter().all(|v| v.abs() <= cfg.ceiling));
+            // Before the first sample over the ceiling (less look-ahead and smoothing), untouched.
+            if let Some(first) = original.iter().position(|v| v.abs() > cfg.ceiling) {
+                let clear = first.saturating_sub(80 + 40 + 1);
+                proptest::prop_assert_eq!(&x[..clear], &original[..clear]);
+            } else {
+                proptest::prop_assert_eq!(&x, &original);
+            }
+        }
+    }
+
     #[test]
     fn quiet_audio_is_untouched() {
         let mut x = vec![0.5f32, -0.9, 0.2];

@@ -16,12 +16,12 @@
 //! divides the span by r and keeps the nuclei, so the rate follows r as long as the count holds.
 //! docs/arousal.md has the measurement behind the settings: on twelve espeak-ng commands the count
 //! equals the number of syllables of the text, and stretching by 0.7–1.4 scales the rate by r
-//! within −12 % … +14 %.
+//! within −11 % … +13 %.
 //!
 //! [`SpeechRate::tempo_bpm`] expresses the rate as beats per minute with one beat per
 //! `syllables_per_beat` nuclei (default 2: English alternates stressed and unstressed syllables, so
 //! a stress beat falls on about every second syllable). That puts espeak-ng's 120–210 words per
-//! minute at 95–195 BPM, inside the arousal's 60–200 BPM normalisation range rather than beyond it.
+//! minute at 94–194 BPM, inside the arousal's 60–200 BPM normalisation range rather than beyond it.
 
 use super::pitch::{yin_track, YinConfig};
 use super::stft::hann;
@@ -179,6 +179,7 @@ fn silence_threshold(db: &[f64], silence_db: f64) -> Option<f64> {
     sorted.sort_by(f64::total_cmp);
     let top = *sorted.get((0.99 * (sorted.len().checked_sub(1)?) as f64).round() as usize)?;
     let quietest = *sorted.first()?;
+    // −150 dB: below any recording's noise floor, above the −200 dB of digital zeros.
     (top > -150.0).then(|| (top - silence_db).max(quietest))
 }
 
