@@ -1,6 +1,7 @@
 //! `echovla eval`: open-loop L2 / collision (EVAL.md), from files (`--pred P --gt G`) or by running a
-//! dataset through a server (`--server URL --dataset D`); prints the paper's Table I as markdown, or
-//! the report as JSON with `--json`.
+//! dataset through servers (`--server URL[,URL…] --dataset D`: one server, a proxy, or several
+//! replicas, each kept busy); prints the paper's Table I as markdown, or the report as JSON with
+//! `--json`.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -22,13 +23,15 @@ pub struct EvalArgs {
     /// Ground truth (JSON Lines: token, trajectory, mask?, objects?).
     #[arg(long, requires = "pred")]
     pub gt: Option<PathBuf>,
-    /// Base URL of a running echovla server; every dataset sample goes to URL/v1/plan.
-    #[arg(long, requires = "dataset")]
-    pub server: Option<String>,
+    /// Base URL of a running echovla server (or of a proxy in front of several); every dataset
+    /// sample goes to URL/v1/plan. Several URLs (repeated, or comma-separated) share the samples,
+    /// each with --concurrency requests in flight.
+    #[arg(long, requires = "dataset", value_delimiter = ',', num_args = 1..)]
+    pub server: Vec<String>,
     /// Dataset (JSON Lines: token, image, audio, prompt?, trajectory, objects?).
     #[arg(long, requires = "server")]
     pub dataset: Option<PathBuf>,
-    /// Requests in flight at once.
+    /// Requests in flight at once, per --server URL.
     #[arg(long, default_value_t = 4)]
     pub concurrency: usize,
     /// Seconds before one request is given up.
@@ -52,11 +55,11 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let report = match (&args.pred, &args.gt, &args.server, &args.dataset) {
-        (Some(pred), Some(gt), None, None) => {
+    let report = match (&args.pred, &args.gt, args.server.as_slice(), &args.dataset) {
+        (Some(pred), Some(gt), [], None) => {
             report_from_files(pred, gt, args.convention, args.collision)?
         }
-        (None, None, Some(url), Some(dataset)) => report_from_server(url, dataset, &args)?,
+        (None, None, [_, ..], Some(dataset)) => report_from_server(&args.server, dataset, &args)?,
         _ => bail!("give either --pred and --gt, or --server and --dataset"),
     };
     if args.json {
@@ -103,16 +106,20 @@ pub fn report_from_files(
     ))
 }
 
-/// Runs every dataset sample through the server, writes `--results` if asked, and scores the answers.
+/// Runs every dataset sample through the servers at `urls`, writes `--results` if asked (each line
+/// naming the URL that answered), prints how many samples each URL took, and scores the answers.
 pub fn report_from_server(
-    url: &str,
+    urls: &[String],
     dataset: &Path,
     args: &EvalArgs,
 ) -> anyhow::Result<EvalReport> {
+    if urls.is_empty() {
+        bail!("--server needs at least one URL");
+    }
     let name = dataset.display().to_string();
     let (samples, mut problems) = read_jsonl::<DatasetSample>(&read(dataset)?, &name);
     let cfg = RemoteConfig {
-        url: url.to_string(),
+        urls: urls.to_vec(),
         base_dir: dataset
             .parent()
             .map_or_else(|| PathBuf::from("."), Path::to_path_buf),
@@ -137,6 +144,19 @@ pub fn report_from_server(
         bar.inc(1);
     }));
     bar.finish();
+    if urls.len() > 1 {
+        for url in urls {
+            let taken = results.iter().filter(|r| r.server.as_deref() == Some(url));
+            let (answered, failed) = taken.fold((0, 0), |(a, f), r| {
+                if r.error.is_none() {
+                    (a + 1, f)
+                } else {
+                    (a, f + 1)
+                }
+            });
+            eprintln!("{url}: {answered} samples answered, {failed} failed");
+        }
+    }
     if let Some(path) = &args.results {
         let lines: Vec<String> = results
             .iter()

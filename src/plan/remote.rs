@@ -1,10 +1,15 @@
-//! Runs an evaluation dataset through a running server's `POST /v1/plan` (multipart parts `image`,
-//! `audio` and optional `prompt`) with bounded concurrency, keeping one result per sample so that a
-//! failed request stays visible.
+//! Runs an evaluation dataset through running servers' `POST /v1/plan` (multipart parts `image`,
+//! `audio` and optional `prompt`): one URL or several (replicas, or a proxy in front of them), each
+//! kept busy with a bounded number of requests, keeping one result per sample so that a failed
+//! request stays visible.
 
+use std::collections::VecDeque;
+use std::future::Future;
 use std::path::{Path, PathBuf};
+use std::pin::Pin;
 use std::time::{Duration, Instant};
 
+use futures::stream::FuturesUnordered;
 use futures::StreamExt;
 use serde::{Deserialize, Serialize};
 
@@ -49,6 +54,9 @@ pub struct SampleResult {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     pub latency_ms: f64,
+    /// The URL that answered (absent when no server took the sample).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub server: Option<String>,
 }
 
 impl SampleResult {
@@ -74,16 +82,80 @@ impl SampleResult {
 
 #[derive(Debug, Clone)]
 pub struct RemoteConfig {
-    /// Server base URL, e.g. `http://127.0.0.1:8080`.
-    pub url: String,
+    /// Server base URLs, e.g. `http://127.0.0.1:8080`: one server, a proxy in front of several, or
+    /// several servers (replicas).
+    pub urls: Vec<String>,
     /// Directory the dataset's relative paths start from.
     pub base_dir: PathBuf,
+    /// Requests in flight at once per URL.
     pub concurrency: usize,
     pub timeout: Duration,
 }
 
+/// How often one sample may be sent back to the queue by a 429 before it counts as failed.
+pub const MAX_BUSY_RETRIES: usize = 5;
+/// The longest wait honoured from a `Retry-After` header (and the wait when a 429 has none: 1 s).
+const MAX_RETRY_AFTER: Duration = Duration::from_secs(30);
+
+/// Why one request produced no waypoints. The first two mean the sample is not done with: it goes
+/// to another server (`Unavailable`) or back to the queue (`Busy`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+enum RequestError {
+    /// The connection failed or broke before a whole response, or 503 (loading, draining): this
+    /// server takes no more work.
+    #[error("{0}")]
+    Unavailable(String),
+    /// 429: the server's queue is full.
+    #[error("{message}")]
+    Busy {
+        message: String,
+        retry_after: Duration,
+    },
+    /// The sample failed: an HTTP error, a timeout, a bad response, no waypoints, an unreadable file.
+    #[error("{0}")]
+    Failed(String),
+}
+
+type Answer = (Option<String>, Vec<[f64; 2]>);
+
+/// A sample waiting for a server, with how often a full queue has sent it back.
+#[derive(Clone, Copy)]
+struct Queued<'a> {
+    line: usize,
+    sample: &'a DatasetSample,
+    busy_retries: usize,
+}
+
+/// What the dispatcher waits for: a finished request, or the end of a wait a 429 asked for.
+enum Event<'a> {
+    Answered {
+        server: usize,
+        queued: Queued<'a>,
+        outcome: Result<Answer, RequestError>,
+        latency_ms: f64,
+    },
+    WaitedOut {
+        server: usize,
+        queued: Queued<'a>,
+    },
+}
+
+/// One URL: its endpoint, requests in flight (or waits) and whether it still takes work.
+struct Server {
+    url: String,
+    endpoint: String,
+    in_flight: usize,
+    usable: bool,
+}
+
 /// Sends every sample; `on_done` is called once per finished sample (a progress bar). Results come
-/// back in dataset order.
+/// back in dataset order, each naming the URL that answered.
+///
+/// Every URL has `concurrency` slots; a slot that frees takes the next sample, so each server stays
+/// busy and a faster one takes more. A URL that refuses connections, breaks one, or answers 503 gets
+/// no more work and its sample goes to another; a 429 holds the slot for `Retry-After` and sends the
+/// sample back to the queue (at most `MAX_BUSY_RETRIES` times). When no URL is left, the remaining
+/// samples fail with the last reason.
 pub async fn run_dataset(
     cfg: &RemoteConfig,
     samples: &[(usize, DatasetSample)],
@@ -95,41 +167,138 @@ pub async fn run_dataset(
             let message = format!("cannot build an HTTP client: {e}");
             return samples
                 .iter()
-                .map(|(line, s)| failed(*line, &s.token, message.clone(), 0.0))
+                .map(|(line, s)| failed(*line, &s.token, message.clone(), 0.0, None))
                 .collect();
         }
     };
-    let endpoint = format!("{}/v1/plan", cfg.url.trim_end_matches('/'));
-    let mut results: Vec<SampleResult> = futures::stream::iter(samples)
-        .map(|(line, sample)| {
-            let (client, endpoint, on_done) = (&client, &endpoint, &on_done);
-            async move {
-                let started = Instant::now();
-                let outcome = request(client, endpoint, &cfg.base_dir, sample).await;
-                let ms = started.elapsed().as_secs_f64() * 1e3;
-                let result = match outcome {
-                    Ok((text, waypoints)) => SampleResult {
-                        line: *line,
-                        token: sample.token.clone(),
+    let mut servers: Vec<Server> = cfg
+        .urls
+        .iter()
+        .map(|url| Server {
+            url: url.clone(),
+            endpoint: format!("{}/v1/plan", url.trim_end_matches('/')),
+            in_flight: 0,
+            usable: true,
+        })
+        .collect();
+    let slots = cfg.concurrency.max(1);
+    let mut queue: VecDeque<Queued> = samples
+        .iter()
+        .map(|(line, sample)| Queued {
+            line: *line,
+            sample,
+            busy_retries: 0,
+        })
+        .collect();
+    let mut running: FuturesUnordered<Pin<Box<dyn Future<Output = Event> + '_>>> =
+        FuturesUnordered::new();
+    let mut results = Vec::with_capacity(samples.len());
+    let mut last_unavailable = String::from("no server URL was given");
+    let mut finish = |result: SampleResult| {
+        on_done(&result);
+        results.push(result);
+    };
+    loop {
+        // One slot per URL per round, so that every server starts with work.
+        for _ in 0..slots {
+            for (server, s) in servers.iter_mut().enumerate() {
+                if !s.usable || s.in_flight >= slots {
+                    continue;
+                }
+                let Some(queued) = queue.pop_front() else {
+                    break;
+                };
+                s.in_flight += 1;
+                let (client, endpoint, base) = (&client, s.endpoint.clone(), &cfg.base_dir);
+                running.push(Box::pin(async move {
+                    let started = Instant::now();
+                    let outcome = request(client, &endpoint, base, queued.sample).await;
+                    Event::Answered {
+                        server,
+                        queued,
+                        outcome,
+                        latency_ms: started.elapsed().as_secs_f64() * 1e3,
+                    }
+                }));
+            }
+        }
+        let Some(event) = running.next().await else {
+            break;
+        };
+        match event {
+            Event::WaitedOut { server, queued } => {
+                servers[server].in_flight -= 1;
+                queue.push_front(queued);
+            }
+            Event::Answered {
+                server,
+                queued,
+                outcome,
+                latency_ms,
+            } => {
+                let s = &mut servers[server];
+                s.in_flight -= 1;
+                let (line, token) = (queued.line, &queued.sample.token);
+                match outcome {
+                    Ok((text, waypoints)) => finish(SampleResult {
+                        line,
+                        token: token.clone(),
                         waypoints: Some(waypoints),
                         text,
                         error: None,
-                        latency_ms: ms,
-                    },
-                    Err(message) => failed(*line, &sample.token, message, ms),
-                };
-                on_done(&result);
-                result
+                        latency_ms,
+                        server: Some(s.url.clone()),
+                    }),
+                    Err(RequestError::Unavailable(message)) => {
+                        s.usable = false;
+                        last_unavailable = message;
+                        queue.push_front(queued);
+                    }
+                    Err(RequestError::Busy { retry_after, .. })
+                        if queued.busy_retries < MAX_BUSY_RETRIES =>
+                    {
+                        s.in_flight += 1;
+                        let queued = Queued {
+                            busy_retries: queued.busy_retries + 1,
+                            ..queued
+                        };
+                        running.push(Box::pin(async move {
+                            tokio::time::sleep(retry_after).await;
+                            Event::WaitedOut { server, queued }
+                        }));
+                    }
+                    Err(e) => finish(failed(
+                        line,
+                        token,
+                        e.to_string(),
+                        latency_ms,
+                        Some(s.url.clone()),
+                    )),
+                }
             }
-        })
-        .buffer_unordered(cfg.concurrency.max(1))
-        .collect()
-        .await;
+        }
+    }
+    // What is still queued found no usable server.
+    for left in queue {
+        finish(failed(
+            left.line,
+            &left.sample.token,
+            last_unavailable.clone(),
+            0.0,
+            None,
+        ));
+    }
     results.sort_by_key(|r| r.line);
     results
 }
 
-fn failed(line: usize, token: &str, message: String, latency_ms: f64) -> SampleResult {
+fn failed(
+    line: usize,
+    token: &str,
+    message: String,
+    latency_ms: f64,
+    server: Option<String>,
+) -> SampleResult {
     SampleResult {
         line,
         token: token.into(),
@@ -137,6 +306,7 @@ fn failed(line: usize, token: &str, message: String, latency_ms: f64) -> SampleR
         text: None,
         error: Some(message),
         latency_ms,
+        server,
     }
 }
 
@@ -166,44 +336,73 @@ async fn request(
     endpoint: &str,
     base: &Path,
     sample: &DatasetSample,
-) -> Result<(Option<String>, Vec<[f64; 2]>), String> {
+) -> Result<Answer, RequestError> {
     let mut form = reqwest::multipart::Form::new()
         .part("image", file_part(base, &sample.image).await?)
         .part("audio", file_part(base, &sample.audio).await?);
     if let Some(prompt) = &sample.prompt {
         form = form.text("prompt", prompt.clone());
     }
+    let transport = |what: &str, e: reqwest::Error| {
+        let message = format!("{what} {endpoint} failed: {e}");
+        // A timeout is the user's limit on a slow answer, not a server that went away.
+        if e.is_timeout() {
+            RequestError::Failed(message)
+        } else {
+            RequestError::Unavailable(message)
+        }
+    };
     let response = client
         .post(endpoint)
         .multipart(form)
         .send()
         .await
-        .map_err(|e| format!("request to {endpoint} failed: {e}"))?;
+        .map_err(|e| transport("request to", e))?;
     let status = response.status();
+    let retry_after = retry_after(response.headers());
     let body = response
         .text()
         .await
-        .map_err(|e| format!("reading the response from {endpoint}: {e}"))?;
+        .map_err(|e| transport("reading the response from", e))?;
     if !status.is_success() {
         let snippet: String = body.chars().take(300).collect();
-        return Err(format!("HTTP {status}: {snippet}"));
+        let message = format!("HTTP {status} from {endpoint}: {snippet}");
+        return Err(match status {
+            reqwest::StatusCode::SERVICE_UNAVAILABLE => RequestError::Unavailable(message),
+            reqwest::StatusCode::TOO_MANY_REQUESTS => RequestError::Busy {
+                message,
+                retry_after,
+            },
+            _ => RequestError::Failed(message),
+        });
     }
     let parsed: PlanResponse = serde_json::from_str(&body)
-        .map_err(|e| format!("the response is not a plan response: {e}"))?;
+        .map_err(|e| RequestError::Failed(format!("the response is not a plan response: {e}")))?;
     match parsed.plan.waypoints {
         Some(w) => Ok((parsed.text, w.iter().map(|p| [p.x, p.y]).collect())),
-        None => Err(format!(
+        None => Err(RequestError::Failed(format!(
             "the plan has no waypoints: {}",
             parsed.plan.error.as_deref().unwrap_or("no reason given")
-        )),
+        ))),
     }
 }
 
-async fn file_part(base: &Path, rel: &str) -> Result<reqwest::multipart::Part, String> {
+/// `Retry-After` in whole seconds (the form echovla sends), capped; 1 s when absent or unreadable.
+fn retry_after(headers: &reqwest::header::HeaderMap) -> Duration {
+    headers
+        .get(reqwest::header::RETRY_AFTER)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok())
+        .map_or(Duration::from_secs(1), |s| {
+            Duration::from_secs(s).min(MAX_RETRY_AFTER)
+        })
+}
+
+async fn file_part(base: &Path, rel: &str) -> Result<reqwest::multipart::Part, RequestError> {
     let path = base.join(rel);
     let bytes = tokio::fs::read(&path)
         .await
-        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+        .map_err(|e| RequestError::Failed(format!("cannot read {}: {e}", path.display())))?;
     let name = path
         .file_name()
         .map_or_else(|| rel.to_string(), |n| n.to_string_lossy().into_owned());
