@@ -261,3 +261,32 @@ fn the_nginx_limits_fit_the_server_defaults() {
     assert!(retry.split_whitespace().all(|c| c != "timeout"), "{retry}");
     assert!(retry.contains("http_503"), "{retry}");
 }
+
+#[test]
+fn nginx_sets_request_headers_once_for_every_location() {
+    // nginx inherits proxy_set_header and add_header into a location only if the location sets
+    // none of its own: one `proxy_set_header Connection ""` there would drop Host, X-Request-Id
+    // and the WebSocket upgrade headers for that route, and one add_header the Retry-After.
+    let conf = repo_file("deploy/nginx/echovla.conf");
+    let mut in_location = false;
+    for (n, line) in conf.lines().enumerate() {
+        let line = line.trim();
+        if line.starts_with("location ") {
+            in_location = true;
+        } else if line == "}" {
+            in_location = false;
+        } else if in_location {
+            assert!(
+                !line.starts_with("proxy_set_header") && !line.starts_with("add_header"),
+                "echovla.conf:{}: `{line}` inside a location",
+                n + 1
+            );
+        }
+    }
+    for header in ["X-Request-Id", "Upgrade", "Connection", "Host"] {
+        assert!(
+            conf.contains(&format!("proxy_set_header {header} ")),
+            "{header}"
+        );
+    }
+}

@@ -1,5 +1,5 @@
-# The image deploy/k8s/deployment.yaml runs: echovla built with CUDA, on NVIDIA's CUDA runtime.
-# Build from the repository root (BuildKit reads Dockerfile.dockerignore beside this file):
+# The image deploy/k8s/deployment.yaml runs: echovla built with CUDA, on NVIDIA's CUDA runtime (the
+# CUDA counterpart of the CPU image in the repository root's Dockerfile). Build from the root:
 #
 #   docker build -f deploy/docker/Dockerfile --build-arg CUDA_COMPUTE_CAP=90 -t echovla:0.1.0-cuda .
 #
@@ -10,12 +10,17 @@ FROM nvidia/cuda:12.6.3-devel-ubuntu24.04 AS build
 RUN apt-get update \
     && apt-get install -y --no-install-recommends build-essential ca-certificates curl pkg-config \
     && rm -rf /var/lib/apt/lists/*
-RUN curl --proto '=https' --tlsv1.2 -sSf https://sh.rustup.rs | sh -s -- -y --profile minimal
+# The toolchain of the root Dockerfile's rust:1.95 image.
+RUN curl --proto '=https' --tlsv1.2 -sSf https://sh.rustup.rs | sh -s -- -y --profile minimal --default-toolchain 1.95
 ENV PATH=/root/.cargo/bin:$PATH
 ARG CUDA_COMPUTE_CAP=90
 ENV CUDA_COMPUTE_CAP=$CUDA_COMPUTE_CAP
 WORKDIR /src
-COPY . .
+COPY Cargo.toml Cargo.lock ./
+COPY src ./src
+COPY models ./models
+COPY benches ./benches
+COPY proto ./proto
 RUN cargo build --release --features cuda --bin echovla
 
 FROM nvidia/cuda:12.6.3-runtime-ubuntu24.04

@@ -92,7 +92,8 @@ plans_ok() {
 
 snapshot() { for p in "${REPLICA_PORTS[@]}"; do plans_ok "$p"; done; }
 
-# Per-replica difference of two snapshots, as "r1=N r2=N r3=N"; sets $spread_min.
+# Prints the per-replica difference of two snapshots ("r1(:PORT)=N …"); sets $spread_min (call it
+# directly, not in $(…), or the variable is lost with the subshell).
 per_replica() {
     local -a before=($1) after=($2)
     local out="" i d
@@ -170,21 +171,64 @@ before=$(snapshot)
 loadgen --requests 60 --concurrency 6 --max-new-tokens 16 >"$run/spread.json"
 after=$(snapshot)
 echo "loadgen: $(statuses <"$run/spread.json")"
-echo "answered per replica: $(per_replica "$before" "$after")"
+echo -n "answered per replica: "
+per_replica "$before" "$after"
 [[ $(count_status "$run/spread.json" 200) == 60 ]] || fail "not every request got 200"
 ((spread_min > 0)) || fail "a replica got no request"
 
-log "2a. streamed plans (SSE): 30 requests at concurrency 6, 32 tokens each"
+log "1b. request ids: the client's X-Request-Id reaches the replica and comes back"
+rid="run-local-$$-$RANDOM"
+echoed=$(curl -s -o /dev/null -D - --max-time 30 -H "X-Request-Id: $rid" -H 'Content-Type: application/json' \
+    -d '{"prompt": "Turn left.", "options": {"max_new_tokens": 4}}' "$proxy/v1/plan" |
+    tr -d '\r' | sed -n 's/^x-request-id: //Ip')
+logged_by=$(grep -l "request_id=$rid" "$run"/replica-*.log | xargs -r -n1 basename | tr '\n' ' ')
+echo "sent $rid; echoed ${echoed:-nothing}; logged by ${logged_by:-no replica}"
+[[ $echoed == "$rid" && -n $logged_by ]] || fail "the request id was lost on the way"
+
+log "1c. eval --server with the three replica URLs (2 requests in flight each), 24 samples"
+for k in $(seq 1 24); do
+    printf '{"token": "s%d", "image": "%s", "audio": "%s", "trajectory": [[1,0],[2,0],[3,0],[4,0],[5,0],[6,0]]}\n' \
+        "$k" "$IMAGE" "$AUDIO"
+done >"$run/dataset.jsonl"
+urls=$(printf 'http://127.0.0.1:%s,' "${REPLICA_PORTS[@]}")
+if "$BIN/echovla" eval --server "${urls%,}" --dataset "$run/dataset.jsonl" --concurrency 2 \
+    --timeout-s 60 --results "$run/eval-results.jsonl" --json >"$run/eval.json" 2>"$run/eval.err"; then
+    grep 'samples answered' "$run/eval.err"
+    python3 -c 'import json,sys; r=json.load(open(sys.argv[1])); print("scored samples:", r["samples"], "problems:", len(r["problems"]))' "$run/eval.json"
+    [[ $(grep -c '"error"' "$run/eval-results.jsonl" || true) == 0 ]] || fail "an eval sample failed"
+    [[ $(grep -c ' 0 samples answered' "$run/eval.err" || true) == 0 ]] || fail "a replica got no eval sample"
+else
+    fail "eval --server failed: $(tail -3 "$run/eval.err")"
+fi
+
+log "2a. streamed plans (SSE): 30 requests at concurrency 6, 32 tokens each; then one of 256 tokens, timed"
 loadgen --requests 30 --concurrency 6 --stream --max-new-tokens 32 --ignore-eos >"$run/stream.json"
 echo "loadgen: $(statuses <"$run/stream.json")"
 [[ $(count_status "$run/stream.json" 200) == 30 ]] || fail "a streamed request failed"
-# The first token arrives before the whole answer: the proxy does not buffer.
-python3 - "$run/stream.json" <<'EOF' || fail "streamed responses were buffered"
-import json, sys
-s = json.load(open(sys.argv[1]))
-ttft, total = s["ttft_ms"]["p50"], s["latency_ms"]["p50"]
-print(f"ttft p50 {ttft:.0f} ms < latency p50 {total:.0f} ms")
-sys.exit(0 if ttft < 0.8 * total else 1)
+# Through an unbuffered proxy the first token arrives long before the plan event.
+python3 - "$proxy" <<'EOF' || fail "the streamed response was buffered"
+import http.client, json, sys, time
+host, port = sys.argv[1].removeprefix("http://").split(":")
+conn = http.client.HTTPConnection(host, int(port), timeout=60)
+body = json.dumps({"prompt": "Turn left.", "options": {"max_new_tokens": 256, "ignore_eos": True}})
+started = time.monotonic()
+conn.request("POST", "/v1/plan?stream=true", body, {"Content-Type": "application/json"})
+response = conn.getresponse()
+first = last = None
+tokens = 0
+for _ in range(100_000):
+    line = response.readline()
+    if not line:
+        break
+    if line.startswith(b"event: token"):
+        tokens += 1
+        first = first or time.monotonic() - started
+    if line.startswith(b"event: plan"):
+        last = time.monotonic() - started
+if first is None or last is None:
+    sys.exit(f"no token or no plan event ({tokens} token events)")
+print(f"{tokens} token events; first after {first * 1e3:.0f} ms, plan event after {last * 1e3:.0f} ms")
+sys.exit(0 if first < 0.5 * last else 1)
 EOF
 
 log "2b. overload: 60 requests at concurrency 40 (3 replicas x queue $QUEUE_CAPACITY); a 429 through the proxy"
@@ -205,10 +249,10 @@ echo "loadgen: $(statuses <"$run/overload.json")"
 if [[ -n $seen ]]; then echo "a 429 through the proxy carried: $seen"; else fail "no 429 with Retry-After seen"; fi
 
 # ---------------------------------------------------------------------------------------------
-log "3. WebSocket sessions through the proxy: 4 cars x 2 sessions (reconnect as the same car)"
+log "3. WebSocket sessions through the proxy: 9 cars x 2 sessions (reconnect as the same car), 512 tokens"
 ws_from=$(wc -l <"$run/access.log")
 if "$VENV/bin/python" "$here/ws_session.py" --url "ws://127.0.0.1:$PROXY_PORT/v1/stream" \
-    --cars 4 --sessions-per-car 2 --image "$IMAGE" --audio "$AUDIO" >"$run/ws.jsonl"; then
+    --cars 9 --sessions-per-car 2 --image "$IMAGE" --audio "$AUDIO" >"$run/ws.jsonl"; then
     :
 else
     fail "a WebSocket session failed"
@@ -219,7 +263,7 @@ tail -n +"$((ws_from + 1))" "$run/access.log" | grep 'GET /v1/stream' |
     sed -E 's/.* upstream=\[([^]]*)\].* car=(.*)$/\2 \1/' | sort | uniq -c | tee "$run/ws-affinity.txt"
 cars=$(awk '{print $2}' "$run/ws-affinity.txt" | sort -u | wc -l)
 rows=$(wc -l <"$run/ws-affinity.txt")
-[[ $cars == 4 && $rows == 4 ]] || fail "a car's sessions went to more than one replica"
+[[ $cars == 9 && $rows == 9 ]] || fail "a car's sessions went to more than one replica"
 
 # ---------------------------------------------------------------------------------------------
 # A replica stopped while loadgen runs: $1 signal, $2 replica index, loadgen args after.
@@ -230,7 +274,7 @@ kill_mid_run() {
     from=$(wc -l <"$run/access.log")
     loadgen "$@" >"$run/$name.json" &
     local lg=$!
-    sleep 3
+    sleep 2
     echo "kill -$sig replica $((victim + 1)) (:${REPLICA_PORTS[$victim]}) at $(date -u +%T)"
     kill "-$sig" "${replica_pid[$victim]}"
     wait "$lg"
@@ -238,29 +282,35 @@ kill_mid_run() {
     local retried
     retried=$(tail -n +"$((from + 1))" "$run/access.log" | grep -c 'upstream=\[[^]]*, ' || true)
     echo "requests the proxy sent to a second replica: $retried"
-    tail -n +"$((from + 1))" "$run/access.log" | grep 'upstream=\[[^]]*, ' | head -3 | sed 's/^/  /'
+    tail -n +"$((from + 1))" "$run/access.log" | { grep 'upstream=\[[^]]*, ' || true; } | head -3 | sed 's/^/  /'
     wait "${replica_pid[$victim]}" 2>/dev/null || true
+    if [[ $sig == TERM ]]; then
+        # What the replica finished between SIGTERM and its exit, from its own log.
+        awk '/shutting down: draining/ {n = 0; t0 = substr($1, 12, 12); on = 1}
+             on && /finished processing request/ && /path=\/v1\/plan/ && /status=200/ {n++}
+             on && /server stopped/ {printf "  replica %d: %d requests answered 200 while draining (%s to %s)\n", v, n, t0, substr($1, 12, 12); on = 0}' \
+            v=$((victim + 1)) "$run/replica-$((victim + 1)).log"
+    fi
 }
 
-log "4a. SIGTERM (as Kubernetes stops a pod) mid-run: 90 whole requests at concurrency 6"
-kill_mid_run TERM 1 term-whole --requests 90 --concurrency 6 --max-new-tokens 16
-grep -h 'draining\|server stopped' "$run/replica-2.log" | sed 's/^/  replica 2: /' | tail -2
+log "4a. SIGTERM (as Kubernetes stops a pod) mid-run: 90 whole requests of 192 tokens at concurrency 6"
+kill_mid_run TERM 1 term-whole --requests 90 --concurrency 6 --max-new-tokens 192 --ignore-eos
 [[ $(count_status "$run/term-whole.json" 200) == 90 ]] || fail "a request was lost while a replica drained"
 start_replica 1
 sleep 6 # past fail_timeout: the proxy sends to the restarted replica again
 
-log "4b. SIGKILL (a crash) mid-run: 90 whole requests at concurrency 6"
-kill_mid_run KILL 2 kill-whole --requests 90 --concurrency 6 --max-new-tokens 16
-[[ $(count_status "$run/kill-whole.json" 200) == 90 ]] || fail "a whole request was lost with the killed replica"
+log "4b. SIGKILL (a crash) mid-run: 150 whole requests at concurrency 6"
+kill_mid_run KILL 2 kill-whole --requests 150 --concurrency 6 --max-new-tokens 16
+[[ $(count_status "$run/kill-whole.json" 200) == 150 ]] || fail "a whole request was lost with the killed replica"
 start_replica 2
 sleep 6
 
-log "4c. SIGKILL mid-run, streamed: 60 streamed requests at concurrency 6, 64 tokens"
-kill_mid_run KILL 0 kill-stream --requests 60 --concurrency 6 --stream --max-new-tokens 64 --ignore-eos
+log "4c. SIGKILL mid-run, streamed: 120 streamed requests at concurrency 6, 64 tokens"
+kill_mid_run KILL 0 kill-stream --requests 120 --concurrency 6 --stream --max-new-tokens 64 --ignore-eos
 cut=$(count_status "$run/kill-stream.json" 0)
 ok=$(count_status "$run/kill-stream.json" 200)
 echo "streams cut by the crash (client sees a broken response, status 0 in loadgen): $cut; complete: $ok"
-[[ $((cut + ok)) == 60 ]] || fail "a streamed request ended other than complete or visibly cut"
+[[ $((cut + ok)) == 120 ]] || fail "a streamed request ended other than complete or visibly cut"
 
 log "5. every replica stopped: the proxy's own answer"
 for i in 0 1 2; do stop_pid "${replica_pid[$i]}"; done

@@ -33,7 +33,7 @@ async def one_session(url, car, jpeg, wav, timeout_s):
         await ws.send(json.dumps({"type": "frame", "timestamp": 0.0}))
         await ws.send(jpeg)
         await ws.send(json.dumps({"type": "command_start", "id": "c1", "audio_format": "wav",
-                                  "options": {"max_new_tokens": 48}}))
+                                  "options": {"max_new_tokens": 512}}))
         for i in range(0, len(wav), 3200):
             await ws.send(wav[i:i + 3200])
         await ws.send(json.dumps({"type": "command_end", "id": "c1"}))
@@ -45,6 +45,8 @@ async def one_session(url, car, jpeg, wav, timeout_s):
                 tokens += 1
             elif kind == "plan":
                 waypoints = event["plan"].get("waypoints") or []
+                if len(waypoints) != 6:
+                    raise RuntimeError(f"{car}: a plan with {len(waypoints)} waypoints: {event['plan']}")
                 return {"car": car, "session_id": session["session_id"], "tokens": tokens,
                         "waypoints": len(waypoints),
                         "command_end_to_plan_ms": event["latency"]["command_end_to_plan_ms"],
@@ -57,7 +59,7 @@ async def one_session(url, car, jpeg, wav, timeout_s):
 async def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--url", required=True, help="ws://HOST:PORT/v1/stream")
-    parser.add_argument("--cars", type=int, default=4)
+    parser.add_argument("--cars", type=int, default=6)
     parser.add_argument("--sessions-per-car", type=int, default=2)
     parser.add_argument("--image", required=True)
     parser.add_argument("--audio", required=True)
