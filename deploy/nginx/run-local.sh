@@ -234,19 +234,25 @@ EOF
 log "2b. overload: 60 requests at concurrency 40 (3 replicas x queue $QUEUE_CAPACITY); a 429 through the proxy"
 loadgen --requests 60 --concurrency 40 --max-new-tokens 64 --ignore-eos >"$run/overload.json" &
 overload=$!
-seen=""
-for _ in $(seq 1 40); do
-    headers=$(curl -s -o /dev/null -D - --max-time 10 -H 'Content-Type: application/json' \
-        -d '{"prompt": "Turn left.", "options": {"max_new_tokens": 8}}' "$proxy/v1/plan" | tr -d '\r')
-    if grep -q '^HTTP/1.1 429' <<<"$headers"; then
-        seen=$(grep -i '^retry-after:' <<<"$headers" || true)
-        break
-    fi
-    sleep 0.1
+sleep 0.5
+# 20 more requests at once while the replicas are full: some must come back 429, each with Retry-After.
+probe_pids=()
+for k in $(seq 1 20); do
+    curl -s -o /dev/null -D "$run/probe-$k.headers" --max-time 30 -H 'Content-Type: application/json' \
+        -d '{"prompt": "Turn left.", "options": {"max_new_tokens": 8}}' "$proxy/v1/plan" &
+    probe_pids+=($!)
 done
+wait "${probe_pids[@]}" || true
 wait "$overload"
 echo "loadgen: $(statuses <"$run/overload.json")"
-if [[ -n $seen ]]; then echo "a 429 through the proxy carried: $seen"; else fail "no 429 with Retry-After seen"; fi
+mapfile -t refused < <(grep -l '^HTTP/1.1 429' "$run"/probe-*.headers || true)
+missing=0
+for f in "${refused[@]}"; do grep -qi '^retry-after:' "$f" || missing=$((missing + 1)); done
+echo "20 probes at once: ${#refused[@]} answered 429, $missing of those without Retry-After"
+if ((${#refused[@]} > 0)); then
+    echo "a 429 through the proxy: $(head -1 "${refused[0]}" | tr -d '\r'); $(grep -i '^retry-after:' "${refused[0]}" | tr -d '\r')"
+fi
+((${#refused[@]} > 0 && missing == 0)) || fail "no 429, or a 429 without Retry-After"
 
 # ---------------------------------------------------------------------------------------------
 log "3. WebSocket sessions through the proxy: 9 cars x 2 sessions (reconnect as the same car), 512 tokens"
