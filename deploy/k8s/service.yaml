@@ -9,6 +9,8 @@ metadata:
     app.kubernetes.io/name: echovla
 spec:
   type: ClusterIP
+  # HTTP requests carry everything they need: any replica takes any request (docs/deploy.md).
+  sessionAffinity: None
   selector:
     app.kubernetes.io/name: echovla
   ports:

@@ -40,9 +40,14 @@ if [[ "$listed" != "$present" ]]; then
     exit 1
 fi
 
+resources=$(cat "${manifests[@]}" | grep -c '^kind:')
+echo "files: $(for f in "${manifests[@]}"; do basename "$f"; done | tr '\n' ' ')($resources resources)"
 failed=0
 for minor in $(seq "$MIN_K8S" "$MAX_K8S"); do
-    if ! "$VENV/bin/kubernetes-validate" --strict -k "1.$minor.0" "${manifests[@]}"; then
+    if "$VENV/bin/kubernetes-validate" --strict --quiet -k "1.$minor.0" "${manifests[@]}"; then
+        echo "Kubernetes 1.$minor: $resources resources valid"
+    else
+        echo "Kubernetes 1.$minor: INVALID (above)"
         failed=1
     fi
 done

@@ -5,7 +5,8 @@
 #   2. streamed plans (SSE) come through unbuffered, and a 429 comes through with Retry-After,
 #   3. WebSocket driving sessions work through the proxy, each car's sessions on one replica,
 #   4. a replica stopped mid-run: SIGTERM (a Kubernetes stop: it drains) and SIGKILL (a crash),
-#      with whole and with streamed responses: which requests succeed, which get an error.
+#      with whole and with streamed responses: which requests succeed, which get an error,
+#   5. with every replica gone, the proxy's own 503 with Retry-After.
 # Everything it starts it stops (trap on EXIT); every wait is bounded in tries and time.
 #
 #   deploy/nginx/run-local.sh            # needs nginx (apt-get install -y nginx), python3, cargo
@@ -291,10 +292,11 @@ kill_mid_run() {
     tail -n +"$((from + 1))" "$run/access.log" | { grep 'upstream=\[[^]]*, ' || true; } | head -3 | sed 's/^/  /'
     wait "${replica_pid[$victim]}" 2>/dev/null || true
     if [[ $sig == TERM ]]; then
-        # What the replica finished between SIGTERM and its exit, from its own log.
+        # The jobs the replica finished between SIGTERM and its exit (its worker's log lines; a
+        # streamed response's request line is logged at its head, before the drain).
         awk '/shutting down: draining/ {n = 0; t0 = substr($1, 12, 12); on = 1}
-             on && /finished processing request/ && /path=\/v1\/plan/ && /status=200/ {n++}
-             on && /server stopped/ {printf "  replica %d: %d requests answered 200 while draining (%s to %s)\n", v, n, t0, substr($1, 12, 12); on = 0}' \
+             on && /engine::worker: done tokens=/ {n++}
+             on && /server stopped/ {printf "  replica %d: %d jobs finished while draining (%s to %s)\n", v, n, t0, substr($1, 12, 12); on = 0}' \
             v=$((victim + 1)) "$run/replica-$((victim + 1)).log"
     fi
 }
@@ -317,6 +319,12 @@ cut=$(count_status "$run/kill-stream.json" 0)
 ok=$(count_status "$run/kill-stream.json" 200)
 echo "streams cut by the crash (client sees a broken response, status 0 in loadgen): $cut; complete: $ok"
 [[ $((cut + ok)) == 120 ]] || fail "a streamed request ended other than complete or visibly cut"
+start_replica 0
+sleep 6
+
+log "4d. SIGTERM mid-run, streamed: 90 streamed requests of 192 tokens at concurrency 6"
+kill_mid_run TERM 2 term-stream --requests 90 --concurrency 6 --stream --max-new-tokens 192 --ignore-eos
+[[ $(count_status "$run/term-stream.json" 200) == 90 ]] || fail "a streamed request was lost while a replica drained"
 
 log "5. every replica stopped: the proxy's own answer"
 for i in 0 1 2; do stop_pid "${replica_pid[$i]}"; done

@@ -49,7 +49,7 @@ async def one_session(url, car, jpeg, wav, timeout_s):
                     raise RuntimeError(f"{car}: a plan with {len(waypoints)} waypoints: {event['plan']}")
                 return {"car": car, "session_id": session["session_id"], "tokens": tokens,
                         "waypoints": len(waypoints),
-                        "command_end_to_plan_ms": event["latency"]["command_end_to_plan_ms"],
+                        "command_end_to_plan_ms": round(event["latency"]["command_end_to_plan_ms"], 1),
                         "wall_ms": round((time.monotonic() - started) * 1e3, 1)}
             elif kind in ("error", "cancelled"):
                 raise RuntimeError(f"{car}: {event}")
