@@ -4,11 +4,10 @@
 //! request stays visible.
 
 use std::collections::VecDeque;
-use std::future::Future;
 use std::path::{Path, PathBuf};
-use std::pin::Pin;
 use std::time::{Duration, Instant};
 
+use futures::future::LocalBoxFuture;
 use futures::stream::FuturesUnordered;
 use futures::StreamExt;
 use serde::{Deserialize, Serialize};
@@ -171,46 +170,86 @@ pub async fn run_dataset(
                 .collect();
         }
     };
-    let mut servers: Vec<Server> = cfg
-        .urls
-        .iter()
-        .map(|url| Server {
-            url: url.clone(),
-            endpoint: format!("{}/v1/plan", url.trim_end_matches('/')),
-            in_flight: 0,
-            usable: true,
-        })
-        .collect();
-    let slots = cfg.concurrency.max(1);
-    let mut queue: VecDeque<Queued> = samples
-        .iter()
-        .map(|(line, sample)| Queued {
-            line: *line,
-            sample,
-            busy_retries: 0,
-        })
-        .collect();
-    let mut running: FuturesUnordered<Pin<Box<dyn Future<Output = Event> + '_>>> =
-        FuturesUnordered::new();
+    let mut dispatch = Dispatch::new(cfg, &client, samples);
     let mut results = Vec::with_capacity(samples.len());
-    let mut last_unavailable = String::from("no server URL was given");
-    let mut finish = |result: SampleResult| {
+    loop {
+        dispatch.fill_slots();
+        let Some(event) = dispatch.running.next().await else {
+            break;
+        };
+        if let Some(result) = dispatch.settle(event) {
+            on_done(&result);
+            results.push(result);
+        }
+    }
+    for result in dispatch.unplaced() {
         on_done(&result);
         results.push(result);
-    };
-    loop {
-        // One slot per URL per round, so that every server starts with work.
-        for _ in 0..slots {
-            for (server, s) in servers.iter_mut().enumerate() {
-                if !s.usable || s.in_flight >= slots {
+    }
+    results.sort_by_key(|r| r.line);
+    results
+}
+
+/// The samples waiting, the servers and their slots, and the requests (or waits) in flight.
+struct Dispatch<'a> {
+    client: &'a reqwest::Client,
+    base_dir: &'a Path,
+    slots: usize,
+    servers: Vec<Server>,
+    queue: VecDeque<Queued<'a>>,
+    running: FuturesUnordered<LocalBoxFuture<'a, Event<'a>>>,
+    last_unavailable: String,
+}
+
+impl<'a> Dispatch<'a> {
+    fn new(
+        cfg: &'a RemoteConfig,
+        client: &'a reqwest::Client,
+        samples: &'a [(usize, DatasetSample)],
+    ) -> Self {
+        let servers = cfg
+            .urls
+            .iter()
+            .map(|url| Server {
+                url: url.clone(),
+                endpoint: format!("{}/v1/plan", url.trim_end_matches('/')),
+                in_flight: 0,
+                usable: true,
+            })
+            .collect();
+        let queue = samples
+            .iter()
+            .map(|(line, sample)| Queued {
+                line: *line,
+                sample,
+                busy_retries: 0,
+            })
+            .collect();
+        Self {
+            client,
+            base_dir: &cfg.base_dir,
+            slots: cfg.concurrency.max(1),
+            servers,
+            queue,
+            running: FuturesUnordered::new(),
+            last_unavailable: String::from("no server URL was given"),
+        }
+    }
+
+    /// Gives queued samples to free slots, one slot per usable URL per round, so that every server
+    /// starts with work.
+    fn fill_slots(&mut self) {
+        for _ in 0..self.slots {
+            for (server, s) in self.servers.iter_mut().enumerate() {
+                if !s.usable || s.in_flight >= self.slots {
                     continue;
                 }
-                let Some(queued) = queue.pop_front() else {
-                    break;
+                let Some(queued) = self.queue.pop_front() else {
+                    return;
                 };
                 s.in_flight += 1;
-                let (client, endpoint, base) = (&client, s.endpoint.clone(), &cfg.base_dir);
-                running.push(Box::pin(async move {
+                let (client, base, endpoint) = (self.client, self.base_dir, s.endpoint.clone());
+                self.running.push(Box::pin(async move {
                     let started = Instant::now();
                     let outcome = request(client, &endpoint, base, queued.sample).await;
                     Event::Answered {
@@ -222,74 +261,76 @@ pub async fn run_dataset(
                 }));
             }
         }
-        let Some(event) = running.next().await else {
-            break;
-        };
-        match event {
+    }
+
+    /// Frees the event's slot and returns the sample's result if it is done; a sample a server did
+    /// not take goes back to the queue.
+    fn settle(&mut self, event: Event<'a>) -> Option<SampleResult> {
+        let (server, queued, outcome, latency_ms) = match event {
             Event::WaitedOut { server, queued } => {
-                servers[server].in_flight -= 1;
-                queue.push_front(queued);
+                self.servers[server].in_flight -= 1;
+                self.queue.push_front(queued);
+                return None;
             }
             Event::Answered {
                 server,
                 queued,
                 outcome,
                 latency_ms,
-            } => {
-                let s = &mut servers[server];
-                s.in_flight -= 1;
-                let (line, token) = (queued.line, &queued.sample.token);
-                match outcome {
-                    Ok((text, waypoints)) => finish(SampleResult {
-                        line,
-                        token: token.clone(),
-                        waypoints: Some(waypoints),
-                        text,
-                        error: None,
-                        latency_ms,
-                        server: Some(s.url.clone()),
-                    }),
-                    Err(RequestError::Unavailable(message)) => {
-                        s.usable = false;
-                        last_unavailable = message;
-                        queue.push_front(queued);
-                    }
-                    Err(RequestError::Busy { retry_after, .. })
-                        if queued.busy_retries < MAX_BUSY_RETRIES =>
-                    {
-                        s.in_flight += 1;
-                        let queued = Queued {
-                            busy_retries: queued.busy_retries + 1,
-                            ..queued
-                        };
-                        running.push(Box::pin(async move {
-                            tokio::time::sleep(retry_after).await;
-                            Event::WaitedOut { server, queued }
-                        }));
-                    }
-                    Err(e) => finish(failed(
-                        line,
-                        token,
-                        e.to_string(),
-                        latency_ms,
-                        Some(s.url.clone()),
-                    )),
-                }
+            } => (server, queued, outcome, latency_ms),
+        };
+        let s = &mut self.servers[server];
+        s.in_flight -= 1;
+        let (line, token) = (queued.line, &queued.sample.token);
+        match outcome {
+            Ok((text, waypoints)) => Some(SampleResult {
+                line,
+                token: token.clone(),
+                waypoints: Some(waypoints),
+                text,
+                error: None,
+                latency_ms,
+                server: Some(s.url.clone()),
+            }),
+            Err(RequestError::Unavailable(message)) => {
+                s.usable = false;
+                self.last_unavailable = message;
+                self.queue.push_front(queued);
+                None
             }
+            Err(RequestError::Busy { retry_after, .. })
+                if queued.busy_retries < MAX_BUSY_RETRIES =>
+            {
+                // The slot stays taken while the server asked to wait.
+                s.in_flight += 1;
+                let queued = Queued {
+                    busy_retries: queued.busy_retries + 1,
+                    ..queued
+                };
+                self.running.push(Box::pin(async move {
+                    tokio::time::sleep(retry_after).await;
+                    Event::WaitedOut { server, queued }
+                }));
+                None
+            }
+            Err(e) => Some(failed(
+                line,
+                token,
+                e.to_string(),
+                latency_ms,
+                Some(s.url.clone()),
+            )),
         }
     }
-    // What is still queued found no usable server.
-    for left in queue {
-        finish(failed(
-            left.line,
-            &left.sample.token,
-            last_unavailable.clone(),
-            0.0,
-            None,
-        ));
+
+    /// Once nothing is in flight: the samples no usable server was left to take, failed with the
+    /// last reason a server gave.
+    fn unplaced(self) -> impl Iterator<Item = SampleResult> + 'a {
+        let reason = self.last_unavailable;
+        self.queue
+            .into_iter()
+            .map(move |left| failed(left.line, &left.sample.token, reason.clone(), 0.0, None))
     }
-    results.sort_by_key(|r| r.line);
-    results
 }
 
 fn failed(
