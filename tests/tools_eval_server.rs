@@ -318,8 +318,8 @@ fn answered_by(kept: &[Value], url: &str) -> usize {
 #[test]
 fn several_urls_share_the_samples_and_each_stays_busy() {
     let (a, b) = (
-        Counters::new(Mode::Plans, 80),
-        Counters::new(Mode::Plans, 80),
+        Counters::new(Mode::Plans, 150),
+        Counters::new(Mode::Plans, 150),
     );
     let urls = vec![
         start_server(a.clone()),

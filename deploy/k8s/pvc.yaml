@@ -13,7 +13,7 @@ spec:
     - ReadOnlyMany
   resources:
     requests:
-      # Qwen2.5-Omni-3B in bf16 is about 11 GB on disk (docs/deploy.md); room for a LoRA and a second
-      # checkpoint during an upgrade.
+      # The thinker of Qwen2.5-Omni-3B is 9.4 GB in bf16 (docs/deploy.md), the full checkpoint with
+      # its talker more; room for a LoRA and a second checkpoint during an upgrade.
       storage: 40Gi
   # storageClassName: nfs-client
