@@ -7,6 +7,7 @@ use echovla::cli::eval::report_from_files;
 use echovla::cli::modulate::{ModulateArgs, TrajectoryFile};
 use echovla::cli::plot::PlotArgs;
 use echovla::plan::eval::{CollisionProtocol, Convention};
+use echovla::plan::kinematics::KinematicLimits;
 use echovla::plan::modulate::modulate;
 use echovla::plan::Emotion;
 
@@ -103,8 +104,14 @@ fn eval_from_files_reports_malformed_lines() {
         ),
     )
     .expect("pred");
-    let report = report_from_files(&pred, &gt, Convention::Stp3, CollisionProtocol::Box)
-        .expect("the files are read");
+    let report = report_from_files(
+        &pred,
+        &gt,
+        Convention::Stp3,
+        CollisionProtocol::Box,
+        &KinematicLimits::default(),
+    )
+    .expect("the files are read");
     assert_eq!(report.samples, 1);
     assert!((report.l2.avg.expect("scored") - 0.3).abs() < 1e-12);
     let lines: Vec<(String, Option<usize>)> = report
@@ -125,6 +132,7 @@ fn eval_from_files_reports_malformed_lines() {
         &gt,
         Convention::Uniad,
         CollisionProtocol::Box,
+        &KinematicLimits::default(),
     )
     .is_err());
 }

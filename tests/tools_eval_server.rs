@@ -126,6 +126,7 @@ fn server_samples_are_scored_and_failures_kept() {
         collision: CollisionProtocol::Box,
         name: "Ours".into(),
         json: true,
+        kinematics: Default::default(),
     };
     let report = report_from_server(&url, &dataset, &args).expect("the evaluation runs");
     assert_eq!(report.samples, 4);
@@ -192,6 +193,7 @@ fn unreachable_server_fails_every_sample_visibly() {
         collision: CollisionProtocol::Occupancy,
         name: "x".into(),
         json: false,
+        kinematics: Default::default(),
     };
     let report = report_from_server(&url, &dataset, &args).expect("the evaluation runs");
     assert_eq!(report.samples, 0);

@@ -1,6 +1,8 @@
 //! `echovla eval`: open-loop L2 / collision (EVAL.md), from files (`--pred P --gt G`) or by running a
 //! dataset through a server (`--server URL --dataset D`); prints the paper's Table I as markdown, or
-//! the report as JSON with `--json`.
+//! the report as JSON with `--json`. Every predicted trajectory is also checked kinematically from
+//! its sample's `ego` (`plan::feasibility`): the share of infeasible plans and their violations by
+//! kind, per emotion (the prediction's `emotion`, or the server plan's).
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -8,10 +10,13 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use super::checks::KinematicArgs;
 use crate::plan::eval::{
     evaluate, markdown_table, read_jsonl, CollisionProtocol, Convention, EvalReport, GroundTruth,
     Prediction,
 };
+use crate::plan::feasibility::{self, feasibility};
+use crate::plan::kinematics::KinematicLimits;
 use crate::plan::remote::{run_dataset, DatasetSample, RemoteConfig};
 
 #[derive(Debug, clap::Args)]
@@ -49,13 +54,19 @@ pub struct EvalArgs {
     pub name: String,
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub kinematics: KinematicArgs,
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let report = match (&args.pred, &args.gt, &args.server, &args.dataset) {
-        (Some(pred), Some(gt), None, None) => {
-            report_from_files(pred, gt, args.convention, args.collision)?
-        }
+        (Some(pred), Some(gt), None, None) => report_from_files(
+            pred,
+            gt,
+            args.convention,
+            args.collision,
+            &args.kinematics.limits()?,
+        )?,
         (None, None, Some(url), Some(dataset)) => report_from_server(url, dataset, &args)?,
         _ => bail!("give either --pred and --gt, or --server and --dataset"),
     };
@@ -66,6 +77,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         );
     } else {
         print!("{}", markdown_table(&[(&args.name, &report)]));
+        if let Some(kinematics) = &report.kinematics {
+            print!("\n{}", feasibility::markdown_table(kinematics));
+        }
         for p in &report.problems {
             let line = p.line.map_or(String::new(), |l| format!(":{l}"));
             let token = p
@@ -88,19 +102,22 @@ pub fn report_from_files(
     gt: &Path,
     convention: Convention,
     protocol: CollisionProtocol,
+    limits: &KinematicLimits,
 ) -> anyhow::Result<EvalReport> {
     let (pred_name, gt_name) = (pred.display().to_string(), gt.display().to_string());
     let (truths, mut problems) = read_jsonl::<GroundTruth>(&read(gt)?, &gt_name);
     let (predictions, pred_problems) = read_jsonl::<Prediction>(&read(pred)?, &pred_name);
     problems.extend(pred_problems);
-    Ok(evaluate(
+    let mut report = evaluate(
         &predictions,
         &truths,
         convention,
         protocol,
         (&pred_name, &gt_name),
         problems,
-    ))
+    );
+    report.kinematics = Some(feasibility(&predictions, &truths, limits));
+    Ok(report)
 }
 
 /// Runs every dataset sample through the server, writes `--results` if asked, and scores the answers.
@@ -110,6 +127,7 @@ pub fn report_from_server(
     args: &EvalArgs,
 ) -> anyhow::Result<EvalReport> {
     let name = dataset.display().to_string();
+    let limits = args.kinematics.limits()?;
     let (samples, mut problems) = read_jsonl::<DatasetSample>(&read(dataset)?, &name);
     let cfg = RemoteConfig {
         url: url.to_string(),
@@ -175,5 +193,7 @@ pub fn report_from_server(
         !(p.message == "no prediction for this token"
             && p.token.as_deref().is_some_and(|t| failed.contains(&t)))
     });
+    // Checked here, by this run's limits, whatever limits the server applied.
+    report.kinematics = Some(feasibility(&predictions, &truths, &limits));
     Ok(report)
 }

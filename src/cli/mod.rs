@@ -3,6 +3,7 @@
 pub mod arousal;
 pub mod audio_features;
 pub mod augment;
+pub mod checks;
 mod common;
 pub mod eval;
 pub mod generate;

@@ -7,10 +7,12 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
+use super::checks::{read_ego, PlanCheckArgs};
 use super::common::{load_pipeline, read_media, ModelArgs, PixelArgs, SamplingArgs};
 use crate::dump::Dump;
 use crate::pipeline::request::{AudioInput, PlanRequest, RequestOptions};
 use crate::pipeline::PlanOutput;
+use crate::plan::timing::InputTimes;
 use crate::prompt::conversation::PartKind;
 
 #[derive(Debug, Args)]
@@ -55,6 +57,18 @@ pub struct PlanArgs {
     /// Draw the planned trajectory (bird's-eye view, speed as colour) to this PNG.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// The car's state at the frame, as JSON or a JSON file: speed_mps, acceleration_mps2,
+    /// yaw_rate_rps, past_trajectory? ([{t, x, y}], t ≤ 0), navigation? ("turn left in 80 m").
+    #[arg(long)]
+    pub ego: Option<String>,
+    /// Capture time of the camera frame (echoed in plan.timing), seconds.
+    #[arg(long)]
+    pub frame_timestamp_s: Option<f64>,
+    /// When the command's speech ended (echoed in plan.timing), seconds.
+    #[arg(long)]
+    pub speech_end_timestamp_s: Option<f64>,
+    #[command(flatten)]
+    pub checks: PlanCheckArgs,
 }
 
 fn parse_kind(s: &str) -> Result<PartKind, String> {
@@ -70,7 +84,14 @@ fn parse_kind(s: &str) -> Result<PartKind, String> {
 }
 
 pub fn run(args: PlanArgs) -> anyhow::Result<()> {
-    let pipeline = load_pipeline(&args.model)?;
+    let mut pipeline = load_pipeline(&args.model)?;
+    pipeline.plan_checks = args.checks.config()?;
+    let times = InputTimes {
+        frame_timestamp_s: args.frame_timestamp_s,
+        speech_end_timestamp_s: args.speech_end_timestamp_s,
+    }
+    .validate()
+    .map_err(anyhow::Error::msg)?;
     let constrain_cot = args.constrain.as_deref().map(|c| c == "cot");
     let req = PlanRequest {
         image: args.image.as_deref().map(read_media).transpose()?,
@@ -93,6 +114,8 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
             constrain_cot,
             ..args.pixels.options(args.sampling.options(512)?)
         },
+        ego: args.ego.as_deref().map(read_ego).transpose()?,
+        times,
     };
     let mut dump = args.dump.as_ref().map(|_| Dump::new());
     let stream = !args.json;
@@ -160,6 +183,15 @@ fn print_summary(out: &PlanOutput, demo: bool) {
         }
         (_, Some(e)) => println!("no trajectory: {e}"),
         _ => println!("no trajectory"),
+    }
+    if let Some(checks) = &plan.checks {
+        println!("kinematics: {}", checks.summary());
+    }
+    if let Some(clamped) = &plan.clamped {
+        println!("clamped trajectory ({}):", clamped.checks.summary());
+        for p in &clamped.waypoints {
+            println!("  t={:.1}s  x={:+.2}  y={:+.2}", p.t, p.x, p.y);
+        }
     }
     for w in &plan.warnings {
         println!("warning: {w}");

@@ -59,6 +59,8 @@ pub struct ServeArgs {
     pub log_json: bool,
     #[command(flatten)]
     pub ws: super::serve_ws::WsArgs,
+    #[command(flatten)]
+    pub checks: super::checks::PlanCheckArgs,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -91,6 +93,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let load_options = args.model.load_options()?;
     let model = args.model.model.clone();
     let frame = args.trajectory_frame;
+    let plan_checks = args.checks.config()?;
     let load = move || {
         let mut pipeline = match &model {
             Some(model) => Pipeline::load(model, &device, &load_options),
@@ -101,6 +104,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         }
         .map_err(|e| e.to_string())?;
         pipeline.plan_frame = frame;
+        pipeline.plan_checks = plan_checks;
         PipelineBackend::new(pipeline).map_err(|e| e.to_string())
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()

@@ -44,9 +44,12 @@ impl Backend for PipelineBackend {
             Task::Chat {
                 conversation,
                 options,
+                ego,
             } => {
                 let generation = self.pipeline.run(conversation, options, None, on_text)?;
-                let plan = self.parser.parse(&generation.text);
+                let mut plan = self.parser.parse(&generation.text);
+                plan.ego = ego.clone();
+                self.pipeline.check_plan(&mut plan, ego.as_ref())?;
                 Ok(Completion { generation, plan })
             }
             Task::Session(job) => Err(PipelineError::InvalidRequest(format!(

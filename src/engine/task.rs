@@ -10,6 +10,7 @@ use super::error::EngineError;
 use crate::pipeline::request::{Conversation, PlanRequest, RequestOptions};
 use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::GenerateOutput;
+use crate::plan::ego::EgoState;
 use crate::plan::Plan;
 
 /// One unit of model work.
@@ -19,6 +20,9 @@ pub enum Task {
     Chat {
         conversation: Conversation,
         options: RequestOptions,
+        /// The `ego` extension: already rendered into the conversation; the plan's check starts
+        /// from it.
+        ego: Option<EgoState>,
     },
     /// A driving request: camera, spoken command, optional text.
     Plan(Box<PlanRequest>),

@@ -106,6 +106,7 @@ fn chat(prompt: &str) -> Submission {
         task: Task::Chat {
             conversation: vec![Message::text("user", prompt)],
             options: Default::default(),
+            ego: None,
         },
         deadline: None,
     }

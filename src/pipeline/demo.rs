@@ -172,6 +172,7 @@ impl Pipeline {
             device: device.clone(),
             dtype,
             plan_frame: Default::default(),
+            plan_checks: Default::default(),
             grammar: Default::default(),
         })
     }

@@ -16,6 +16,11 @@ pub enum PipelineError {
     File { path: PathBuf, message: String },
     #[error("invalid request: {0}")]
     InvalidRequest(String),
+    #[error(transparent)]
+    Template(#[from] crate::prompt::text_template::TextTemplateError),
+    /// A plan refused by its kinematic check (`--on-infeasible reject`).
+    #[error(transparent)]
+    InfeasiblePlan(crate::plan::kinematics::KinematicsError),
     #[error("model computation failed: {0}")]
     Compute(#[from] candle_core::Error),
     #[error(transparent)]
@@ -44,6 +49,7 @@ impl PipelineError {
         matches!(
             self,
             PipelineError::InvalidRequest(_)
+                | PipelineError::InfeasiblePlan(_)
                 | PipelineError::Audio(_)
                 | PipelineError::Resample(_)
                 | PipelineError::Features(_)

@@ -2,6 +2,7 @@
 //! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
 
 mod demo;
+pub mod driving_prompt;
 mod error;
 pub mod media;
 mod multimodal;
@@ -47,6 +48,8 @@ pub struct Pipeline {
     pub dtype: DType,
     /// The coordinate frame the model writes its trajectories in.
     pub plan_frame: crate::plan::Frame,
+    /// The kinematic check of every parsed plan: its limits and what an infeasible plan gets.
+    pub plan_checks: crate::plan::kinematics::PlanCheckConfig,
     grammar: std::sync::OnceLock<Result<CompiledGrammar, String>>,
 }
 
@@ -100,6 +103,7 @@ impl Pipeline {
             device: device.clone(),
             dtype: ckpt.dtype,
             plan_frame: Default::default(),
+            plan_checks: Default::default(),
             grammar: Default::default(),
         })
     }

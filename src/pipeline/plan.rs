@@ -1,23 +1,28 @@
-//! A driving request end to end: camera image (or frames) + spoken command → the conversation with
-//! the default driving prompts (`models/prompts/`) → generation → the parsed [`Plan`], with the
-//! paper's acoustic arousal of the command alongside the model's own emotion.
+//! A driving request end to end: camera image (or frames) + spoken command (+ ego state) → the
+//! conversation with the default driving prompts (`models/prompts/`) → generation → the parsed
+//! [`Plan`], with the paper's acoustic arousal of the command alongside the model's own emotion, the
+//! inputs it was made from, and its kinematic check.
 
 use std::ops::ControlFlow;
 
 use serde::Serialize;
 
+use super::driving_prompt::driving_user_text;
 use super::media::decode_audio;
-use super::request::{AudioInput, Conversation, MediaInput, PlanRequest};
+use super::request::{AudioInput, Conversation, MediaInput, PlanInputs, PlanRequest};
 use super::{GenerateOutput, Pipeline, PipelineError};
 use crate::audio::arousal::{acoustic_arousal, ArousalRanges};
 use crate::audio::wav::AudioClip;
 use crate::dump::Dump;
+use crate::plan::ego::EgoState;
+use crate::plan::kinematics;
+use crate::plan::timing::PlanTiming;
 use crate::plan::{Plan, PlanParser};
 use crate::prompt::conversation::{Message, Part, PartKind};
 
 /// The default system prompt of driving requests (it states the canonical output format).
 pub const DRIVING_SYSTEM_PROMPT: &str = include_str!("../../models/prompts/driving_system.txt");
-/// The default user text of driving requests.
+/// The default instruction of driving requests (the user text is `driving_user.jinja` around it).
 pub const DRIVING_USER_PROMPT: &str = include_str!("../../models/prompts/driving_user.txt");
 
 /// Waypoint spacing of the canonical format (nuScenes keyframes, 2 Hz).
@@ -56,19 +61,36 @@ impl Pipeline {
         let conversation = self.plan_conversation(req, audio.as_ref().map(|(_, c)| c.clone()))?;
         let generation = self.run(&conversation, &req.options, dump, on_text)?;
         let audio = audio.as_ref().map(|(input, clip)| (clip, origin(input)));
-        self.finish_plan(generation, audio.as_ref().map(|(c, o)| (*c, o.as_str())))
+        let inputs = PlanInputs {
+            ego: req.ego.clone(),
+            times: req.times,
+        };
+        self.finish_plan(
+            generation,
+            audio.as_ref().map(|(c, o)| (*c, o.as_str())),
+            &inputs,
+        )
     }
 
     /// The plan parsed from a generation, with the acoustic arousal of the command's samples (at
-    /// their own rate; `origin` names them in the warning when the arousal cannot be computed).
+    /// their own rate; `origin` names them in the warning when the arousal cannot be computed), the
+    /// inputs it was made from, and its kinematic check ([`kinematics::apply`]: under
+    /// `--on-infeasible reject` an infeasible plan is an error).
     pub(crate) fn finish_plan(
         &self,
         generation: GenerateOutput,
         audio: Option<(&AudioClip, &str)>,
+        inputs: &PlanInputs,
     ) -> Result<PlanOutput, PipelineError> {
         let parser = PlanParser::new(self.plan_frame, WAYPOINT_SPACING_S)
             .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
         let mut plan = parser.parse(&generation.text);
+        plan.ego = inputs.ego.clone();
+        plan.timing = Some(PlanTiming::new(
+            inputs.times,
+            audio.map(|(clip, _)| clip.duration_s()),
+        ));
+        self.check_plan(&mut plan, inputs.ego.as_ref())?;
         if let Some((clip, origin)) = audio {
             match acoustic_arousal(
                 &clip.samples,
@@ -83,6 +105,12 @@ impl Pipeline {
             }
         }
         Ok(PlanOutput { generation, plan })
+    }
+
+    /// The kinematic check of a parsed plan from `ego` (at rest when `None`), by this pipeline's
+    /// limits and policy.
+    pub fn check_plan(&self, plan: &mut Plan, ego: Option<&EgoState>) -> Result<(), PipelineError> {
+        kinematics::apply(plan, ego, &self.plan_checks).map_err(PipelineError::InfeasiblePlan)
     }
 
     /// The conversation of a driving request: system prompt, then the user turn's parts in the
@@ -107,11 +135,7 @@ impl Pipeline {
             (None, true) => None,
         };
         let audio = audio.map(|clip| Part::Audio(MediaInput::Audio(AudioInput::Samples(clip))));
-        let text = Part::Text(
-            req.prompt
-                .clone()
-                .unwrap_or_else(|| DRIVING_USER_PROMPT.trim_end().to_string()),
-        );
+        let text = Part::Text(driving_user_text(req.prompt.as_deref(), req.ego.as_ref())?);
         let order = req
             .order
             .clone()

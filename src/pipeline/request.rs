@@ -3,6 +3,8 @@
 //! front end (CLI, HTTP, WebSocket) shares one path and one set of limits.
 
 use crate::audio::wav::{AudioClip, PcmFormat};
+use crate::plan::ego::EgoState;
+use crate::plan::timing::InputTimes;
 use crate::prompt::conversation::{Message, PartKind};
 
 use super::GenerateOptions;
@@ -76,6 +78,18 @@ pub struct PlanRequest {
     /// Order of the user turn's parts; image (or video), audio, text by default.
     pub order: Option<Vec<PartKind>>,
     pub options: RequestOptions,
+    /// The car's state at the frame (validated): rendered into the user text, the start of the
+    /// kinematic check.
+    pub ego: Option<EgoState>,
+    /// The inputs' timestamps, echoed in `plan.timing`.
+    pub times: InputTimes,
+}
+
+/// What a plan is made from besides the model's text: checked against and echoed in the plan.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PlanInputs {
+    pub ego: Option<EgoState>,
+    pub times: InputTimes,
 }
 
 /// Reads the files a conversation file refers to.

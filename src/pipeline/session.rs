@@ -37,7 +37,7 @@ pub use job::{PrefixReport, SessionJob, SessionStep, StepReport};
 use super::media::prepare;
 use super::multimodal::Embeddings;
 use super::request::{
-    AudioInput, Conversation, EncodedMedia, MediaInput, PlanRequest, RequestOptions,
+    AudioInput, Conversation, EncodedMedia, MediaInput, PlanInputs, PlanRequest, RequestOptions,
 };
 use super::{Pipeline, PipelineError, PlanOutput, Prefilled, Timings};
 use crate::audio::mel::LogMelSpectrogram;
@@ -57,6 +57,10 @@ use rows::{first_row_of_chunk, AudioRows};
 pub struct SessionFrame {
     pub seq: u64,
     pub image: Arc<EncodedMedia>,
+    /// Capture time on the client's clock, seconds.
+    pub timestamp_s: f64,
+    /// The car's state when the frame was taken (validated), if the client sent it.
+    pub ego: Option<crate::plan::ego::EgoState>,
 }
 
 impl PartialEq for SessionFrame {
@@ -85,6 +89,9 @@ pub struct CommandSpec {
     pub prompt: Option<String>,
     /// Generation options (the pixel bounds live in [`PrefixSpec`]).
     pub options: RequestOptions,
+    /// The ego state and timestamps the plan is made from. The ego state renders into the text after
+    /// the audio, so it never changes the cached prefix.
+    pub inputs: PlanInputs,
 }
 
 /// How a command's prompt reached the cache, for latency accounting and the clamp measurement.
@@ -366,7 +373,12 @@ impl DrivingSession {
             }
         }
         let t = Instant::now();
-        let conversation = driving_conversation(p, &prefix.spec, spec.prompt.as_deref())?;
+        let conversation = driving_conversation(
+            p,
+            &prefix.spec,
+            spec.prompt.as_deref(),
+            spec.inputs.ego.as_ref(),
+        )?;
         let counts = PlaceholderCounts {
             audio_tokens: vec![n_rows],
             image_tokens: prefix.image_tokens.clone(),
@@ -448,7 +460,7 @@ impl DrivingSession {
             samples,
             sample_rate_hz: spec.input_rate_hz,
         };
-        let output = p.finish_plan(generation, Some((&clip, "audio")))?;
+        let output = p.finish_plan(generation, Some((&clip, "audio")), &spec.inputs)?;
         Ok(SessionPlan {
             output,
             session: stats,
@@ -490,7 +502,7 @@ fn build_prefix(
         max_pixels: spec.max_pixels,
         ..RequestOptions::default()
     };
-    let conversation = driving_conversation(p, spec, None)?;
+    let conversation = driving_conversation(p, spec, None, None)?;
     let visual: Conversation = conversation
         .iter()
         .map(|m| crate::prompt::conversation::Message {
@@ -582,6 +594,7 @@ fn driving_conversation(
     p: &Pipeline,
     spec: &PrefixSpec,
     prompt: Option<&str>,
+    ego: Option<&crate::plan::ego::EgoState>,
 ) -> Result<Conversation, PipelineError> {
     let placeholder = AudioClip {
         samples: Vec::new(),
@@ -592,6 +605,7 @@ fn driving_conversation(
         audio: Some(AudioInput::Samples(placeholder.clone())),
         prompt: prompt.map(str::to_string),
         system: spec.system.clone(),
+        ego: ego.cloned(),
         ..PlanRequest::default()
     };
     let conversation = p.plan_conversation(&req, Some(placeholder))?;

@@ -15,8 +15,11 @@ use std::collections::HashMap;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use super::ego::EgoState;
+use super::feasibility::FeasibilityReport;
 use super::geometry::{path_headings, OrientedBox};
 use super::occupancy::sample_collisions;
+use super::types::Emotion;
 
 /// nuScenes keyframes are 2 Hz: waypoint k (0-based) is at 0.5·(k + 1) s.
 pub const WAYPOINT_SPACING_S: f64 = 0.5;
@@ -89,6 +92,9 @@ pub struct GroundTruth {
     /// Other agents' boxes, one list per waypoint time.
     #[serde(default)]
     pub objects: Option<Vec<Vec<OrientedBox>>>,
+    /// The car's state at the sample's frame: where the kinematic check starts (at rest without).
+    #[serde(default)]
+    pub ego: Option<EgoState>,
 }
 
 /// One predicted sample.
@@ -96,6 +102,9 @@ pub struct GroundTruth {
 pub struct Prediction {
     pub token: String,
     pub trajectory: Vec<[f64; 2]>,
+    /// The emotion the model inferred, for the feasibility figures per emotion.
+    #[serde(default)]
+    pub emotion: Option<Emotion>,
 }
 
 /// A line or sample that could not be scored, and why.
@@ -141,6 +150,9 @@ pub struct EvalReport {
     /// Occupancy protocol: (sample, waypoint) pairs left uncounted because the ground truth collides.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gt_collisions_excluded: Option<usize>,
+    /// Share of kinematically infeasible plans and their violations, per emotion.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kinematics: Option<FeasibilityReport>,
     pub problems: Vec<Problem>,
 }
 
@@ -238,6 +250,7 @@ pub fn evaluate(
         collision: horizons(&collision_refs, convention),
         gt_collisions_excluded: (protocol == CollisionProtocol::Occupancy)
             .then(|| scored.iter().map(|m| m.excluded).sum()),
+        kinematics: None,
         problems,
     }
 }

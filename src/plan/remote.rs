@@ -8,8 +8,11 @@ use std::time::{Duration, Instant};
 use futures::StreamExt;
 use serde::{Deserialize, Serialize};
 
+use super::ego::EgoState;
 use super::eval::{GroundTruth, Prediction, Problem};
 use super::geometry::OrientedBox;
+use super::kinematics::PlanChecks;
+use super::types::Emotion;
 
 /// One line of the dataset file (EVAL.md); paths are relative to the dataset file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -24,6 +27,9 @@ pub struct DatasetSample {
     pub mask: Option<Vec<bool>>,
     #[serde(default)]
     pub objects: Option<Vec<Vec<OrientedBox>>>,
+    /// Sent as the request's `ego` part; the start of the kinematic check.
+    #[serde(default)]
+    pub ego: Option<EgoState>,
 }
 
 impl DatasetSample {
@@ -33,6 +39,7 @@ impl DatasetSample {
             trajectory: self.trajectory.clone(),
             mask: self.mask.clone(),
             objects: self.objects.clone(),
+            ego: self.ego.clone(),
         }
     }
 }
@@ -46,6 +53,12 @@ pub struct SampleResult {
     pub waypoints: Option<Vec<[f64; 2]>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub text: Option<String>,
+    /// The emotion in the server's plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub emotion: Option<Emotion>,
+    /// The server's own kinematic check of the plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checks: Option<PlanChecks>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     pub latency_ms: f64,
@@ -58,6 +71,7 @@ impl SampleResult {
             (Some(w), None) => Ok(Prediction {
                 token: self.token.clone(),
                 trajectory: w.clone(),
+                emotion: self.emotion,
             }),
             (_, error) => Err(Problem {
                 file: dataset.into(),
@@ -108,11 +122,13 @@ pub async fn run_dataset(
                 let outcome = request(client, endpoint, &cfg.base_dir, sample).await;
                 let ms = started.elapsed().as_secs_f64() * 1e3;
                 let result = match outcome {
-                    Ok((text, waypoints)) => SampleResult {
+                    Ok(answer) => SampleResult {
                         line: *line,
                         token: sample.token.clone(),
-                        waypoints: Some(waypoints),
-                        text,
+                        waypoints: Some(answer.waypoints),
+                        text: answer.text,
+                        emotion: answer.emotion,
+                        checks: answer.checks,
                         error: None,
                         latency_ms: ms,
                     },
@@ -135,6 +151,8 @@ fn failed(line: usize, token: &str, message: String, latency_ms: f64) -> SampleR
         token: token.into(),
         waypoints: None,
         text: None,
+        emotion: None,
+        checks: None,
         error: Some(message),
         latency_ms,
     }
@@ -153,6 +171,18 @@ struct ResponsePlan {
     waypoints: Option<Vec<ResponseWaypoint>>,
     #[serde(default)]
     error: Option<String>,
+    #[serde(default)]
+    emotion: Option<Emotion>,
+    #[serde(default)]
+    checks: Option<PlanChecks>,
+}
+
+/// What a sample's answer contributes to the evaluation.
+struct Answer {
+    text: Option<String>,
+    waypoints: Vec<[f64; 2]>,
+    emotion: Option<Emotion>,
+    checks: Option<PlanChecks>,
 }
 
 #[derive(Deserialize)]
@@ -166,12 +196,16 @@ async fn request(
     endpoint: &str,
     base: &Path,
     sample: &DatasetSample,
-) -> Result<(Option<String>, Vec<[f64; 2]>), String> {
+) -> Result<Answer, String> {
     let mut form = reqwest::multipart::Form::new()
         .part("image", file_part(base, &sample.image).await?)
         .part("audio", file_part(base, &sample.audio).await?);
     if let Some(prompt) = &sample.prompt {
         form = form.text("prompt", prompt.clone());
+    }
+    if let Some(ego) = &sample.ego {
+        let json = serde_json::to_string(ego).map_err(|e| format!("serialising ego: {e}"))?;
+        form = form.text("ego", json);
     }
     let response = client
         .post(endpoint)
@@ -191,7 +225,12 @@ async fn request(
     let parsed: PlanResponse = serde_json::from_str(&body)
         .map_err(|e| format!("the response is not a plan response: {e}"))?;
     match parsed.plan.waypoints {
-        Some(w) => Ok((parsed.text, w.iter().map(|p| [p.x, p.y]).collect())),
+        Some(w) => Ok(Answer {
+            text: parsed.text,
+            waypoints: w.iter().map(|p| [p.x, p.y]).collect(),
+            emotion: parsed.plan.emotion,
+            checks: parsed.plan.checks,
+        }),
         None => Err(format!(
             "the plan has no waypoints: {}",
             parsed.plan.error.as_deref().unwrap_or("no reason given")

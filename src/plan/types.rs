@@ -2,6 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::ego::EgoState;
+use super::kinematics::{ClampedPlan, PlanChecks};
+use super::timing::PlanTiming;
 use crate::audio::arousal::ArousalReport;
 
 /// The user's emotional state: the paper's three classes.
@@ -135,4 +138,16 @@ pub struct Plan {
     /// server), so a client sees when it disagrees with the model's `emotion`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub acoustic_arousal: Option<ArousalReport>,
+    /// The ego state the plan was made from (as validated), so a client can log it with the plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ego: Option<EgoState>,
+    /// When the frame and the command were captured; waypoint times count from the frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub timing: Option<PlanTiming>,
+    /// The kinematic check of `waypoints` (absent without waypoints).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checks: Option<PlanChecks>,
+    /// A trajectory within the limits, beside the model's (`--on-infeasible clamp`, infeasible plans).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clamped: Option<ClampedPlan>,
 }

@@ -5,4 +5,5 @@ pub mod conversation;
 pub mod conversation_file;
 pub mod placeholders;
 pub mod template;
+pub mod text_template;
 pub mod tokenizer;

@@ -18,10 +18,12 @@ use super::openai::{
 };
 use super::request_id::RequestId;
 use super::sse::{self, json_event, EventWriter};
-use super::validation::{check_options, check_text, Checked, OptionsJson};
+use super::validation::{check_ego, check_options, check_text, Checked, OptionsJson};
 use super::AppState;
 use crate::engine::{Completion, EngineError, Submission, Task};
+use crate::pipeline::driving_prompt::driving_user_text;
 use crate::pipeline::request::{Conversation, MediaInput};
+use crate::plan::ego::EgoState;
 use crate::prompt::conversation::{Message, Part};
 
 pub async fn handle(
@@ -55,9 +57,15 @@ pub async fn handle(
     let include_usage = req.stream_options.as_ref().is_some_and(|o| o.include_usage);
     let limits = app.limits.clone();
     let messages = req.messages;
+    let ego = check_ego(req.ego)?;
+    let ego_for_prompt = ego.clone();
     let (conversation, checked) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
         let checked = check_options(&options, &limits)?;
-        Ok((conversation(messages, &limits)?, checked))
+        let mut conversation = conversation(messages, &limits)?;
+        if let Some(ego) = &ego_for_prompt {
+            add_ego_context(&mut conversation, ego)?;
+        }
+        Ok((conversation, checked))
     })
     .await
     .map_err(|e| ApiError::internal(format!("request validation did not finish: {e}")))??;
@@ -67,6 +75,7 @@ pub async fn handle(
         task: Task::Chat {
             conversation,
             options,
+            ego,
         },
         deadline: Some(deadline),
     })?;
@@ -241,6 +250,20 @@ fn conversation(messages: Vec<ChatMessage>, limits: &Limits) -> Result<Conversat
     }
     check_text(limits, texts.iter().map(|t| Some(t.as_str())))?;
     Ok(out)
+}
+
+/// The ego state as the driving template writes it (with an empty instruction), as the first part
+/// of the last user message: the client's own text follows it.
+fn add_ego_context(conversation: &mut Conversation, ego: &EgoState) -> Result<(), ApiError> {
+    let context =
+        driving_user_text(Some(""), Some(ego)).map_err(|e| ApiError::internal(e.to_string()))?;
+    let user = conversation
+        .iter_mut()
+        .rev()
+        .find(|m| m.role == "user")
+        .ok_or_else(|| ApiError::unprocessable("`ego` needs a user message to go with"))?;
+    user.parts.insert(0, Part::Text(context));
+    Ok(())
 }
 
 fn content_part(

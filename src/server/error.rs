@@ -7,6 +7,7 @@ use axum::Json;
 use serde::Serialize;
 
 use crate::engine::{CancelReason, EngineError};
+use crate::pipeline::PipelineError;
 
 /// What went wrong, as clients (and the metrics) see it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -19,6 +20,9 @@ pub enum ErrorKind {
     UnsupportedMediaType,
     /// Well-formed but unusable: corrupt media, options out of range.
     Unprocessable,
+    /// The model's plan failed its kinematic check and the server rejects such plans
+    /// (`--on-infeasible reject`).
+    InfeasiblePlan,
     NotFound,
     ModelNotFound,
     MethodNotAllowed,
@@ -37,7 +41,9 @@ impl ErrorKind {
             ErrorKind::InvalidRequest => StatusCode::BAD_REQUEST,
             ErrorKind::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             ErrorKind::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            ErrorKind::Unprocessable => StatusCode::UNPROCESSABLE_ENTITY,
+            ErrorKind::Unprocessable | ErrorKind::InfeasiblePlan => {
+                StatusCode::UNPROCESSABLE_ENTITY
+            }
             ErrorKind::NotFound | ErrorKind::ModelNotFound => StatusCode::NOT_FOUND,
             ErrorKind::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             ErrorKind::QueueFull => StatusCode::TOO_MANY_REQUESTS,
@@ -55,6 +61,7 @@ impl ErrorKind {
             ErrorKind::PayloadTooLarge => "payload_too_large",
             ErrorKind::UnsupportedMediaType => "unsupported_media_type",
             ErrorKind::Unprocessable => "unprocessable",
+            ErrorKind::InfeasiblePlan => "infeasible_plan",
             ErrorKind::NotFound => "not_found",
             ErrorKind::ModelNotFound => "model_not_found",
             ErrorKind::MethodNotAllowed => "method_not_allowed",
@@ -155,6 +162,9 @@ impl From<EngineError> for ApiError {
             EngineError::DeadlineExceeded => ErrorKind::DeadlineExceeded,
             // Only seen by a client still listening, which then did not cause it.
             EngineError::Cancelled(_) => ErrorKind::ShuttingDown,
+            EngineError::Backend(b) if matches!(**b, PipelineError::InfeasiblePlan(_)) => {
+                ErrorKind::InfeasiblePlan
+            }
             EngineError::Backend(b) if b.is_client_error() => ErrorKind::Unprocessable,
             EngineError::Backend(_) | EngineError::Panicked(_) => ErrorKind::Internal,
         };
@@ -183,7 +193,7 @@ impl IntoResponse for ApiError {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::PipelineError;
+    use crate::plan::kinematics::KinematicsError;
 
     #[test]
     fn engine_errors_map_to_statuses() {
@@ -195,6 +205,18 @@ mod tests {
         assert_eq!(full.retry_after_s, Some(7));
         let client = ApiError::from(EngineError::from(PipelineError::InvalidRequest("x".into())));
         assert_eq!(client.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        let rejected = ApiError::from(EngineError::from(PipelineError::InfeasiblePlan(
+            KinematicsError::Rejected {
+                summary: "infeasible: speed 40.00 m/s > 36.10 at waypoint 1".into(),
+            },
+        )));
+        assert_eq!(rejected.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(rejected.kind.code(), "infeasible_plan");
+        assert!(
+            rejected.message.contains("speed 40.00"),
+            "{}",
+            rejected.message
+        );
         assert_eq!(
             ApiError::from(EngineError::Loading).status(),
             StatusCode::SERVICE_UNAVAILABLE

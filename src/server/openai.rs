@@ -44,6 +44,9 @@ pub struct ChatRequest {
     pub repetition_penalty: Option<f32>,
     pub ignore_eos: Option<bool>,
     pub constrain_cot: Option<bool>,
+    /// The car's state: rendered before the last user message's content by the driving template,
+    /// and the start of the plan's kinematic check.
+    pub ego: Option<crate::plan::ego::EgoState>,
 }
 
 #[derive(Debug, Deserialize)]

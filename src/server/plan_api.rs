@@ -18,6 +18,8 @@ use super::AppState;
 use crate::engine::{Completion, EngineError, Submission, Task};
 use crate::generate::{FinishReason, Usage};
 use crate::pipeline::Timings;
+use crate::plan::ego::EgoState;
+use crate::plan::timing::InputTimes;
 use crate::plan::Plan;
 
 /// The JSON form of a plan request.
@@ -35,6 +37,11 @@ struct PlanJson {
     system: Option<String>,
     #[serde(default)]
     options: OptionsJson,
+    /// The car's state at the frame.
+    ego: Option<EgoState>,
+    /// The inputs' timestamps on the client's clock.
+    #[serde(default)]
+    timing: InputTimes,
 }
 
 #[derive(Debug, Serialize)]
@@ -172,6 +179,8 @@ async fn read_json(request: Request, app: &AppState) -> Result<RawPlan, ApiError
         prompt: json.prompt,
         system: json.system,
         options: json.options,
+        ego: json.ego,
+        timing: json.timing,
     })
 }
 
@@ -180,7 +189,7 @@ async fn read_multipart(request: Request, app: &AppState) -> Result<RawPlan, Api
         .await
         .map_err(|e| ApiError::invalid(format!("invalid multipart request: {}", e.body_text())))?;
     let mut raw = RawPlan::default();
-    let mut options_seen = false;
+    let mut seen = std::collections::HashSet::new();
     loop {
         let field = match multipart.next_field().await {
             Ok(Some(field)) => field,
@@ -216,17 +225,25 @@ async fn read_multipart(request: Request, app: &AppState) -> Result<RawPlan, Api
             }
             "prompt" => set_once(&mut raw.prompt, "prompt", utf8("prompt", bytes)?)?,
             "system" => set_once(&mut raw.system, "system", utf8("system", bytes)?)?,
-            "options" => {
-                if std::mem::replace(&mut options_seen, true) {
-                    return Err(ApiError::invalid("the part `options` appears twice"));
+            "options" | "ego" | "timing" => {
+                if !seen.insert(name.clone()) {
+                    return Err(ApiError::invalid(format!(
+                        "the part `{name}` appears twice"
+                    )));
                 }
-                raw.options = serde_json::from_slice(&bytes)
-                    .map_err(|e| ApiError::invalid(format!("options: invalid JSON: {e}")))?;
+                let invalid = |e: serde_json::Error| {
+                    ApiError::invalid(format!("{name}: invalid JSON: {e}"))
+                };
+                match name.as_str() {
+                    "options" => raw.options = serde_json::from_slice(&bytes).map_err(invalid)?,
+                    "ego" => raw.ego = Some(serde_json::from_slice(&bytes).map_err(invalid)?),
+                    _ => raw.timing = serde_json::from_slice(&bytes).map_err(invalid)?,
+                }
             }
             "" => return Err(ApiError::invalid("a multipart part has no name")),
             other => {
                 return Err(ApiError::invalid(format!(
-                    "unknown part {other:?} (expected image, frame, audio, prompt, system, options)"
+                    "unknown part {other:?} (expected image, frame, audio, prompt, system, options, ego, timing)"
                 )))
             }
         }

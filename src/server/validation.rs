@@ -11,6 +11,8 @@ use super::media::{check_image, decode_audio};
 use crate::generate::SamplingParams;
 use crate::pipeline::request::{PlanRequest, RequestOptions};
 use crate::pipeline::GenerateOptions;
+use crate::plan::ego::EgoState;
+use crate::plan::timing::InputTimes;
 
 /// Generation options as a client writes them (`/v1/plan`'s `options`; chat maps its fields here).
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
@@ -132,11 +134,22 @@ pub struct RawPlan {
     pub prompt: Option<String>,
     pub system: Option<String>,
     pub options: OptionsJson,
+    pub ego: Option<EgoState>,
+    pub timing: InputTimes,
+}
+
+/// The ego state's ranges (422 outside them).
+pub fn check_ego(ego: Option<EgoState>) -> Result<Option<EgoState>, ApiError> {
+    ego.map(EgoState::validate)
+        .transpose()
+        .map_err(|e| ApiError::unprocessable(e.to_string()))
 }
 
 /// Checks a plan request; decodes its audio. CPU work: call it off the async threads.
 pub fn check_plan(raw: RawPlan, limits: &Limits) -> Result<(PlanRequest, Instant), ApiError> {
     let checked = check_options(&raw.options, limits)?;
+    let ego = check_ego(raw.ego)?;
+    let times = raw.timing.validate().map_err(ApiError::unprocessable)?;
     if raw.image.is_some() && !raw.frames.is_empty() {
         return Err(ApiError::invalid(
             "give either `image` or `frame` parts, not both",
@@ -180,6 +193,8 @@ pub fn check_plan(raw: RawPlan, limits: &Limits) -> Result<(PlanRequest, Instant
         system: raw.system,
         order: None,
         options: checked.options,
+        ego,
+        times,
     };
     Ok((request, checked.deadline))
 }

@@ -410,6 +410,7 @@ fn describe(task: &Task) -> (String, Option<String>) {
         Task::Chat {
             conversation,
             options,
+            ..
         } => {
             let mut parts = Vec::new();
             let mut last_text = None;

@@ -74,6 +74,8 @@ impl Case {
             frame: Some(SessionFrame {
                 seq,
                 image: Arc::new(self.image.clone()),
+                timestamp_s: 0.0,
+                ego: None,
             }),
             ..PrefixSpec::default()
         }
@@ -115,6 +117,7 @@ impl Case {
             input_rate_hz: clip.sample_rate_hz,
             prompt: self.prompt.clone(),
             options: self.options.clone(),
+            inputs: Default::default(),
         };
         let report = session
             .start_command(p, &self.prefix(seq), spec)
@@ -207,6 +210,7 @@ fn the_prefix_is_reused_and_rewound_between_commands() {
         input_rate_hz: clip.sample_rate_hz,
         prompt: None,
         options: options(24),
+        inputs: Default::default(),
     };
     session
         .start_command(&p, &first.prefix(7), spec)
@@ -371,6 +375,7 @@ fn commands_need_audio_and_an_open_command() {
         input_rate_hz: 16_000,
         prompt: None,
         options: options(4),
+        inputs: Default::default(),
     };
     session
         .start_command(&p, &case.prefix(1), spec)

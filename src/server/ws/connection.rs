@@ -21,8 +21,10 @@ use crate::engine::{CancelReason, EngineError, EngineState};
 use crate::pipeline::session::{
     DrivingSession, PrefixSpec, SessionConfig, SessionFrame, SessionStep, StepReport,
 };
+use crate::plan::ego::EgoState;
 use crate::server::error::ApiError;
 use crate::server::media::check_image;
+use crate::server::validation::check_ego;
 use crate::server::AppState;
 
 mod command;
@@ -104,6 +106,8 @@ struct Connection {
     next_frame_seq: u64,
     /// A `frame` message announced the next binary message.
     frame_announced: bool,
+    /// The announced frame's timestamp and ego state.
+    announced_meta: (f64, Option<EgoState>),
     command: Option<Command>,
     /// A command that failed while its audio was still arriving: the rest of it is ignored.
     failed: Option<String>,
@@ -139,6 +143,7 @@ impl Connection {
             frames: VecDeque::new(),
             next_frame_seq: 1,
             frame_announced: false,
+            announced_meta: (0.0, None),
             command: None,
             failed: None,
             defaults: PrefixSpec::default(),
@@ -263,7 +268,7 @@ impl Connection {
 
     fn on_client(&mut self, message: ClientMessage) {
         match message {
-            ClientMessage::Frame { timestamp } => {
+            ClientMessage::Frame { timestamp, ego } => {
                 if !timestamp.is_finite() {
                     let e = WsError::new(
                         ErrorCode::InvalidMessage,
@@ -271,6 +276,12 @@ impl Connection {
                     );
                     return self.send(e.event(None));
                 }
+                // Refused like a bad timestamp: the frame is not announced.
+                let ego = match check_ego(ego) {
+                    Ok(ego) => ego,
+                    Err(e) => return self.send(WsError::from(e).event(None)),
+                };
+                self.announced_meta = (timestamp, ego);
                 if self.frame_announced {
                     let e = WsError::new(
                         ErrorCode::InvalidMessage,
@@ -285,7 +296,7 @@ impl Connection {
                     self.send(e.event(id));
                 }
             }
-            ClientMessage::CommandEnd { id } => self.command_end(id),
+            ClientMessage::CommandEnd { id, timestamp } => self.command_end(id, timestamp),
             ClientMessage::Cancel { id } => self.cancel(id),
             ClientMessage::Ping => self.send(ServerEvent::Pong),
         }
@@ -335,7 +346,10 @@ impl Connection {
             Ok(image) => image,
             Err(e) => return self.send(WsError::from(e).event(None)),
         };
+        let (timestamp_s, ego) = std::mem::take(&mut self.announced_meta);
         self.frames.push_back(SessionFrame {
+            timestamp_s,
+            ego,
             seq: self.next_frame_seq,
             image: Arc::new(image),
         });
@@ -397,11 +411,15 @@ impl Connection {
                     command_end_to_plan_ms: ended.elapsed().as_secs_f64() * 1e3,
                 };
                 let generation = plan.output.generation;
+                let mut plan_out = plan.output.plan;
+                if let Some(timing) = plan_out.timing.as_mut() {
+                    timing.speech_end_timestamp_s = command.speech_end_timestamp_s;
+                }
                 let event = PlanEvent {
                     id: command.id,
                     model: self.app.model_name(),
                     text: generation.text,
-                    plan: plan.output.plan,
+                    plan: plan_out,
                     finish_reason: generation.finish_reason,
                     usage: generation.usage,
                     timings: generation.timings,

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::generate::{FinishReason, Usage};
 use crate::pipeline::session::SessionStats;
 use crate::pipeline::Timings;
+use crate::plan::ego::EgoState;
 use crate::plan::Plan;
 use crate::server::error::{ApiError, ErrorKind};
 use crate::server::validation::OptionsJson;
@@ -21,11 +22,17 @@ pub enum ClientMessage {
     Frame {
         /// Capture time in seconds on the client's clock.
         timestamp: f64,
+        /// The car's state when the frame was taken; serves the commands that use this frame.
+        #[serde(default)]
+        ego: Option<EgoState>,
     },
     /// A spoken command begins; its audio follows as binary messages.
     CommandStart(CommandStart),
     CommandEnd {
         id: String,
+        /// When the user stopped speaking, on the client's clock (`plan.timing`).
+        #[serde(default)]
+        timestamp: Option<f64>,
     },
     Cancel {
         id: String,
@@ -48,6 +55,9 @@ pub struct CommandStart {
     pub system: Option<String>,
     #[serde(default)]
     pub options: OptionsJson,
+    /// The car's state now; replaces the ego state of the command's frame.
+    #[serde(default)]
+    pub ego: Option<EgoState>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
@@ -144,6 +154,7 @@ pub enum ErrorCode {
     PayloadTooLarge,
     UnsupportedMediaType,
     Unprocessable,
+    InfeasiblePlan,
     QueueFull,
     Loading,
     ModelUnavailable,
@@ -168,6 +179,7 @@ impl ErrorCode {
             ErrorCode::PayloadTooLarge => "payload_too_large",
             ErrorCode::UnsupportedMediaType => "unsupported_media_type",
             ErrorCode::Unprocessable => "unprocessable",
+            ErrorCode::InfeasiblePlan => "infeasible_plan",
             ErrorCode::QueueFull => "queue_full",
             ErrorCode::Loading => "loading",
             ErrorCode::ModelUnavailable => "model_unavailable",
@@ -185,6 +197,7 @@ impl From<ErrorKind> for ErrorCode {
             ErrorKind::PayloadTooLarge => ErrorCode::PayloadTooLarge,
             ErrorKind::UnsupportedMediaType => ErrorCode::UnsupportedMediaType,
             ErrorKind::Unprocessable => ErrorCode::Unprocessable,
+            ErrorKind::InfeasiblePlan => ErrorCode::InfeasiblePlan,
             ErrorKind::QueueFull => ErrorCode::QueueFull,
             ErrorKind::Loading => ErrorCode::Loading,
             ErrorKind::ModelUnavailable | ErrorKind::ModelNotFound => ErrorCode::ModelUnavailable,
@@ -256,7 +269,10 @@ mod tests {
     fn parses_every_client_message() {
         assert_eq!(
             parse(r#"{"type":"frame","timestamp":1.5}"#),
-            Ok(ClientMessage::Frame { timestamp: 1.5 })
+            Ok(ClientMessage::Frame {
+                timestamp: 1.5,
+                ego: None
+            })
         );
         let start = parse(
             r#"{"type":"command_start","id":"c1","audio_format":"pcm_s16le","sample_rate":16000,
@@ -279,7 +295,10 @@ mod tests {
         }
         assert_eq!(
             parse(r#"{"type":"command_end","id":"c1"}"#),
-            Ok(ClientMessage::CommandEnd { id: "c1".into() })
+            Ok(ClientMessage::CommandEnd {
+                id: "c1".into(),
+                timestamp: None
+            })
         );
         assert_eq!(
             parse(r#"{"type":"cancel","id":"c1"}"#),

@@ -209,6 +209,8 @@ mod tests {
         SessionStep::Prefix(PrefixSpec {
             frame: Some(SessionFrame {
                 seq,
+                timestamp_s: 0.0,
+                ego: None,
                 image: Arc::new(crate::pipeline::request::EncodedMedia {
                     bytes: Vec::new(),
                     origin: "f".into(),

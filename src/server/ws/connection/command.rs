@@ -8,8 +8,10 @@ use super::super::protocol::{CommandStart, ErrorCode, ServerEvent, WsError};
 use super::super::steps::Step;
 use super::Connection;
 use crate::audio::wav::{AudioError, AudioLimits};
+use crate::pipeline::request::PlanInputs;
 use crate::pipeline::session::{CommandSpec, PrefixSpec, SessionStep};
-use crate::server::validation::{check_options, check_text};
+use crate::plan::timing::InputTimes;
+use crate::server::validation::{check_ego, check_options, check_text};
 
 /// The command between `command_start` and its plan (or cancellation, or error).
 pub(super) struct Command {
@@ -22,6 +24,8 @@ pub(super) struct Command {
     timeout: Duration,
     pub(super) ended_at: Option<Instant>,
     pub(super) first_token_at: Option<Instant>,
+    /// `command_end`'s `timestamp`: when the user stopped speaking, on the client's clock.
+    pub(super) speech_end_timestamp_s: Option<f64>,
 }
 
 fn check_command_text(start: &CommandStart, limits: &crate::server::Limits) -> Result<(), WsError> {
@@ -64,6 +68,7 @@ impl Connection {
         let checked =
             check_options(&start.options, &self.app.limits).map_err(|e| invalid(e.into()))?;
         check_command_text(&start, &self.app.limits).map_err(invalid)?;
+        let ego = check_ego(start.ego).map_err(|e| invalid(e.into()))?;
         let audio_limits = AudioLimits {
             max_duration_s: self.limits.max_audio_s,
             ..AudioLimits::default()
@@ -93,10 +98,21 @@ impl Connection {
             ..self.defaults.clone()
         };
         let timeout = checked.deadline.saturating_duration_since(Instant::now());
+        // The plan is made from the command's frame: its timestamp, and its ego state unless the
+        // command brings a newer one.
+        let frame = prefix.frame.as_ref();
+        let inputs = PlanInputs {
+            ego: ego.or_else(|| frame.and_then(|f| f.ego.clone())),
+            times: InputTimes {
+                frame_timestamp_s: frame.map(|f| f.timestamp_s),
+                speech_end_timestamp_s: None,
+            },
+        };
         let spec = CommandSpec {
             input_rate_hz: 0,
             prompt: start.prompt,
             options,
+            inputs,
         };
         let mut command = Command {
             id: id.clone(),
@@ -107,6 +123,7 @@ impl Connection {
             timeout,
             ended_at: None,
             first_token_at: None,
+            speech_end_timestamp_s: None,
         };
         self.prefix_frame = command.prefix.frame.as_ref().map(|f| f.seq);
         self.send(ServerEvent::Accepted { id: id.clone() });
@@ -173,7 +190,7 @@ impl Connection {
         result
     }
 
-    pub(super) fn command_end(&mut self, id: String) {
+    pub(super) fn command_end(&mut self, id: String, timestamp: Option<f64>) {
         if self.failed.as_deref() == Some(id.as_str()) {
             self.failed = None;
             return;
@@ -194,9 +211,19 @@ impl Connection {
             self.failed = None;
             return;
         }
+        if timestamp.is_some_and(|t| !t.is_finite()) {
+            let e = WsError::new(
+                ErrorCode::InvalidMessage,
+                "`timestamp` must be a finite number",
+            );
+            self.fail_command(id, e);
+            self.failed = None;
+            return;
+        }
         if let Some(command) = self.command.as_mut() {
             let now = Instant::now();
             command.ended_at = Some(now);
+            command.speech_end_timestamp_s = timestamp;
             self.steps.push(Step {
                 step: SessionStep::End,
                 command: Some(id),
