@@ -7,7 +7,8 @@ info:
     Every error is a JSON `Error` body. Status codes: 400 malformed request (syntax, encoding,
     unknown or missing fields), 413 a limit exceeded (body, audio duration, image pixels, frames,
     text), 415 wrong Content-Type or unsupported media format, 422 well-formed but unusable (corrupt
-    media, options out of range), 429 queue full (with `Retry-After`), 503 model loading, failed or
+    media, options or ego state out of range; `infeasible_plan` when the server rejects plans that fail
+    their kinematic check, `--on-infeasible reject`), 429 queue full (with `Retry-After`), 503 model loading, failed or
     server draining, 504 the request's deadline passed, 500 only for the server's own faults.
     Every response carries `x-request-id` (the client's, if it sent one).
 
@@ -224,9 +225,9 @@ components:
           properties:
             code:
               type: string
-              enum: [invalid_request, payload_too_large, unsupported_media_type, unprocessable, not_found,
-                     model_not_found, method_not_allowed, queue_full, loading, model_unavailable,
-                     shutting_down, deadline_exceeded, internal_error]
+              enum: [invalid_request, payload_too_large, unsupported_media_type, unprocessable,
+                     infeasible_plan, not_found, model_not_found, method_not_allowed, queue_full, loading,
+                     model_unavailable, shutting_down, deadline_exceeded, internal_error]
             message:
               type: string
               minLength: 1
@@ -274,6 +275,10 @@ components:
           type: string
         options:
           $ref: '#/components/schemas/Options'
+        ego:
+          $ref: '#/components/schemas/EgoState'
+        timing:
+          $ref: '#/components/schemas/InputTimes'
     PlanJsonRequest:
       type: object
       additionalProperties: false
@@ -290,6 +295,107 @@ components:
         prompt: { type: string }
         system: { type: string }
         options: { $ref: '#/components/schemas/Options' }
+        ego: { $ref: '#/components/schemas/EgoState' }
+        timing: { $ref: '#/components/schemas/InputTimes' }
+    PastPoint:
+      type: object
+      additionalProperties: false
+      required: [t, x, 'y']
+      properties:
+        t: { type: number, minimum: -2, maximum: 0, description: Seconds relative to the frame (strictly increasing). }
+        x: { type: number, minimum: -200, maximum: 200, description: Metres forward in the ego frame at the frame. }
+        y: { type: number, minimum: -200, maximum: 200, description: Metres left. }
+    EgoState:
+      type: object
+      additionalProperties: false
+      description: |
+        The car's state when the camera frame was taken, in the ego frame at that time (x forward,
+        y left). Rendered into the driving prompt (models/prompts/driving_user.jinja) and the start of
+        the plan's kinematic check. Values outside the ranges are refused with 422.
+      required: [speed_mps, acceleration_mps2, yaw_rate_rps]
+      properties:
+        speed_mps: { type: number, minimum: 0, maximum: 70 }
+        acceleration_mps2: { type: number, minimum: -15, maximum: 15, description: Longitudinal; negative when braking. }
+        yaw_rate_rps: { type: number, minimum: -2, maximum: 2, description: Positive when turning left. }
+        past_trajectory:
+          type: [array, 'null']
+          maxItems: 51
+          description: Up to 2 s of past positions, oldest first.
+          items: { $ref: '#/components/schemas/PastPoint' }
+        navigation:
+          type: [string, 'null']
+          minLength: 1
+          maxLength: 256
+          description: One line from the navigation system, e.g. "turn left in 80 m".
+    InputTimes:
+      type: object
+      additionalProperties: false
+      description: Capture times of the inputs on the client's clock, echoed in `plan.timing`.
+      properties:
+        frame_timestamp_s: { type: [number, 'null'], description: The camera frame (the last one of `frame` parts). }
+        speech_end_timestamp_s: { type: [number, 'null'], description: When the user stopped speaking. }
+    PlanTiming:
+      type: object
+      additionalProperties: false
+      description: |
+        What the plan was made from, in time: waypoint `t` counts from the camera frame, so waypoint
+        k is due at `frame_timestamp_s + t_k` on the client's clock. Null where the client gave no
+        timestamp (or the request had no audio).
+      required: [frame_timestamp_s, speech_end_timestamp_s, speech_duration_s]
+      properties:
+        frame_timestamp_s: { type: [number, 'null'] }
+        speech_end_timestamp_s: { type: [number, 'null'] }
+        speech_duration_s: { type: [number, 'null'], minimum: 0 }
+    KinematicLimits:
+      type: object
+      additionalProperties: false
+      description: The limits the check applied (flags of `echovla serve`; defaults in docs/server.md).
+      required: [max_speed_mps, max_acceleration_mps2, max_deceleration_mps2, max_jerk_mps3,
+                 max_lateral_acceleration_mps2, max_yaw_rate_rps, max_curvature_per_m, min_heading_step_m]
+      properties:
+        max_speed_mps: { type: number, exclusiveMinimum: 0 }
+        max_acceleration_mps2: { type: number, exclusiveMinimum: 0 }
+        max_deceleration_mps2: { type: number, exclusiveMinimum: 0 }
+        max_jerk_mps3: { type: number, exclusiveMinimum: 0 }
+        max_lateral_acceleration_mps2: { type: number, exclusiveMinimum: 0 }
+        max_yaw_rate_rps: { type: number, exclusiveMinimum: 0 }
+        max_curvature_per_m: { type: number, exclusiveMinimum: 0 }
+        min_heading_step_m: { type: number, exclusiveMinimum: 0 }
+    Violation:
+      type: object
+      additionalProperties: false
+      required: [kind, step, t, value, limit, unit]
+      properties:
+        kind:
+          type: string
+          enum: [speed, longitudinal_acceleration, longitudinal_jerk, lateral_acceleration, curvature, heading_change]
+        step: { type: integer, minimum: 1, description: The waypoint (1-based) ending the interval. }
+        t: { type: number, minimum: 0, description: Time of the finite difference, seconds after the frame. }
+        value: { type: number, description: Signed where the quantity has a sign. }
+        limit: { type: number, description: The limit passed, with the value's sign. }
+        unit: { type: string, enum: [m/s, m/s^2, m/s^3, 1/m, rad] }
+    PlanChecks:
+      type: object
+      additionalProperties: false
+      description: The kinematic check of the waypoints, from the ego state (`initial_state` ego) or from rest.
+      required: [feasible, initial_state, violations, limits]
+      properties:
+        feasible: { type: boolean }
+        initial_state: { type: string, enum: [ego, rest] }
+        violations:
+          type: array
+          items: { $ref: '#/components/schemas/Violation' }
+        limits: { $ref: '#/components/schemas/KinematicLimits' }
+    ClampedPlan:
+      type: object
+      additionalProperties: false
+      description: A trajectory pulled within the limits (`--on-infeasible clamp`), beside the model's, with its own check.
+      required: [waypoints, checks]
+      properties:
+        waypoints:
+          type: array
+          items: { $ref: '#/components/schemas/Waypoint' }
+        checks: { $ref: '#/components/schemas/PlanChecks' }
     Usage:
       type: object
       additionalProperties: false
@@ -321,7 +427,7 @@ components:
       additionalProperties: false
       required: [t, x, 'y']  # quoted: YAML 1.1 readers take a bare y for true
       properties:
-        t: { type: number, description: Seconds after the current keyframe. }
+        t: { type: number, description: Seconds after the camera frame the plan was made from. }
         x: { type: number, description: Metres. }
         y: { type: number, description: Metres. }
     FeatureRange:
@@ -375,6 +481,10 @@ components:
           items: { type: string }
         error: { type: string }
         acoustic_arousal: { $ref: '#/components/schemas/ArousalReport' }
+        ego: { $ref: '#/components/schemas/EgoState' }
+        timing: { $ref: '#/components/schemas/PlanTiming' }
+        checks: { $ref: '#/components/schemas/PlanChecks' }
+        clamped: { $ref: '#/components/schemas/ClampedPlan' }
     PlanResponse:
       type: object
       additionalProperties: false
@@ -403,7 +513,8 @@ components:
         OpenAI's chat-completions request. Parameters the model cannot honour (`n` > 1, `stop`,
         penalties, logprobs, tools, response formats other than text, audio output) are accepted at
         their neutral value and refused with 422 otherwise. Extensions: `top_k`,
-        `repetition_penalty`, `ignore_eos`, `constrain_cot`.
+        `repetition_penalty`, `ignore_eos`, `constrain_cot`, `ego` (rendered by the driving template
+        before the last user message's content; the start of the plan's kinematic check).
       properties:
         model: { type: string }
         messages:
@@ -441,6 +552,10 @@ components:
         repetition_penalty: { type: [number, 'null'], exclusiveMinimum: 0 }
         ignore_eos: { type: [boolean, 'null'] }
         constrain_cot: { type: [boolean, 'null'] }
+        ego:
+          oneOf:
+            - type: 'null'
+            - $ref: '#/components/schemas/EgoState'
     ChatMessage:
       type: object
       additionalProperties: false

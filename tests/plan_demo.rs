@@ -137,3 +137,66 @@ fn unconstrained_random_output_does_not_parse() {
     let out = p.plan(&req, |_| ControlFlow::Continue(())).unwrap();
     assert!(out.plan.error.is_some(), "{}", out.generation.text);
 }
+
+#[test]
+fn plan_cli_checks_the_demo_models_noisy_plans_from_the_ego_state() {
+    let ego = r#"{"speed_mps": 8.0, "acceleration_mps2": 0.0, "yaw_rate_rps": 0.0, "navigation": "turn left in 80 m"}"#;
+    let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
+        .args(["plan", "--json", "--on-infeasible", "clamp", "--ego", ego])
+        .args(["--frame-timestamp-s", "12.4", "--image"])
+        .arg(example("front_camera.jpg"))
+        .arg("--audio")
+        .arg(example("turn_left_speed_up.wav"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let plan = &v["plan"];
+    assert_eq!(plan["ego"]["navigation"], "turn left in 80 m", "{plan}");
+    assert_eq!(plan["timing"]["frame_timestamp_s"], 12.4);
+    let checks = &plan["checks"];
+    assert_eq!(checks["initial_state"], "ego");
+    assert_eq!(
+        checks["feasible"], false,
+        "random weights, noisy plan: {plan}"
+    );
+    let violations = checks["violations"].as_array().unwrap();
+    assert!(!violations.is_empty());
+    for v in violations {
+        assert!(v["value"].as_f64().unwrap().abs() > v["limit"].as_f64().unwrap().abs());
+    }
+    // Clamped beside the model's trajectory, which is left as the model wrote it.
+    assert_eq!(
+        plan["clamped"]["waypoints"].as_array().map(Vec::len),
+        Some(6)
+    );
+    assert_ne!(plan["clamped"]["waypoints"], plan["waypoints"]);
+
+    // Rejected: the command fails and says why.
+    let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
+        .args(["plan", "--on-infeasible", "reject", "--ego", ego, "--image"])
+        .arg(example("front_camera.jpg"))
+        .arg("--audio")
+        .arg(example("turn_left_speed_up.wav"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("kinematically infeasible"), "{stderr}");
+
+    // An ego state out of range is refused before the model runs.
+    let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
+        .args([
+            "plan",
+            "--ego",
+            r#"{"speed_mps": -3, "acceleration_mps2": 0, "yaw_rate_rps": 0}"#,
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("ego.speed_mps"));
+}

@@ -57,6 +57,17 @@ fn every_component_schema_compiles_and_rejects_a_wrong_instance() {
             b["surprise"] = json!(1);
             b
         },
+        {
+            let mut b = good.clone();
+            b["plan"]["checks"] = json!({"feasible": false, "initial_state": "rest", "limits": {},
+                "violations": [{"kind": "teleport", "step": 1, "t": 0.1, "value": 1, "limit": 1, "unit": "m/s"}]});
+            b
+        },
+        {
+            let mut b = good.clone();
+            b["plan"]["ego"] = json!({"speed_mps": -1, "acceleration_mps2": 0, "yaw_rate_rps": 0});
+            b
+        },
     ] {
         assert!(
             !spec

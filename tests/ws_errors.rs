@@ -208,6 +208,13 @@ fn the_shared_definitions_are_those_of_openapi() {
         "Frame",
         "ArousalReport",
         "FeatureRange",
+        "EgoState",
+        "PastPoint",
+        "PlanTiming",
+        "PlanChecks",
+        "Violation",
+        "KinematicLimits",
+        "ClampedPlan",
     ] {
         assert_eq!(
             ws["$defs"][name],

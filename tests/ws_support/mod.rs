@@ -316,10 +316,24 @@ pub fn pcm_of(wav: &[u8]) -> (Vec<u8>, u32) {
     )
 }
 
-/// The parts of a streamed and a one-shot result that must agree.
+/// The parts of a streamed and a one-shot result that must agree. Only the timestamps of
+/// `plan.timing` differ: the session knows its frame's, the one-shot request was given none.
 pub fn same_result(streamed: &Value, one_shot: &Value) {
     assert_eq!(streamed["text"], one_shot["text"], "generated text");
-    assert_eq!(streamed["plan"], one_shot["plan"], "parsed plan");
+    let without_timestamps = |plan: &Value| {
+        let mut plan = plan.clone();
+        for field in ["frame_timestamp_s", "speech_end_timestamp_s"] {
+            if let Some(timing) = plan["timing"].as_object_mut() {
+                timing.remove(field);
+            }
+        }
+        plan
+    };
+    assert_eq!(
+        without_timestamps(&streamed["plan"]),
+        without_timestamps(&one_shot["plan"]),
+        "parsed plan"
+    );
     assert_eq!(streamed["usage"], one_shot["usage"], "usage");
     assert_eq!(streamed["finish_reason"], one_shot["finish_reason"]);
 }
