@@ -11,6 +11,7 @@ use axum::routing::post;
 use axum::{Json, Router};
 use echovla::cli::eval::{report_from_server, EvalArgs};
 use echovla::plan::eval::{CollisionProtocol, Convention};
+use echovla::plan::kinematics::ViolationKind;
 use serde_json::{json, Value};
 
 #[derive(Default)]
@@ -18,6 +19,8 @@ struct Counters {
     in_flight: AtomicUsize,
     max_in_flight: AtomicUsize,
     requests: AtomicUsize,
+    /// Requests whose `ego` part was a valid ego state.
+    egos: AtomicUsize,
 }
 
 /// Answers by the `prompt` part (the sample's token): "ok*" → a plan offset 0.5 m sideways from the
@@ -34,6 +37,9 @@ async fn plan(State(c): State<Arc<Counters>>, mut form: Multipart) -> (StatusCod
             "image" => image = Some(bytes),
             "audio" => audio = Some(bytes),
             "prompt" => prompt = String::from_utf8_lossy(&bytes).into_owned(),
+            "ego" if serde_json::from_slice::<echovla::plan::ego::EgoState>(&bytes).is_ok() => {
+                c.egos.fetch_add(1, Ordering::SeqCst);
+            }
             _ => {}
         }
     }
@@ -60,9 +66,13 @@ async fn plan(State(c): State<Arc<Counters>>, mut form: Multipart) -> (StatusCod
             let waypoints: Vec<Value> = (1..=6)
                 .map(|k| json!({"t": 0.5 * k as f64, "x": k as f64, "y": 0.5}))
                 .collect();
+            let mut plan = json!({"waypoints": waypoints});
+            if prompt == "ok1" || prompt == "ok2" {
+                plan["emotion"] = json!("urgent");
+            }
             (
                 StatusCode::OK,
-                Json(json!({"text": "Trajectory: ...", "plan": {"waypoints": waypoints}})),
+                Json(json!({"text": "Trajectory: ...", "plan": plan})),
             )
         }
     }
@@ -103,8 +113,14 @@ fn server_samples_are_scored_and_failures_kept() {
     let straight = "[[1,0],[2,0],[3,0],[4,0],[5,0],[6,0]]";
     let mut lines = Vec::new();
     for token in ["ok1", "ok2", "fail", "ok3", "noplan", "ok4"] {
+        // Only ok1 knows it is already moving at the plan's 2 m/s.
+        let ego = if token == "ok1" {
+            r#", "ego": {"speed_mps": 2.0, "acceleration_mps2": 0.0, "yaw_rate_rps": 0.0}"#
+        } else {
+            ""
+        };
         lines.push(format!(
-            r#"{{"token": "{token}", "image": "media/cam.jpg", "audio": "media/cmd.wav", "prompt": "{token}", "trajectory": {straight}}}"#
+            r#"{{"token": "{token}", "image": "media/cam.jpg", "audio": "media/cmd.wav", "prompt": "{token}", "trajectory": {straight}{ego}}}"#
         ));
     }
     lines.insert(2, "{broken".into());
@@ -134,6 +150,27 @@ fn server_samples_are_scored_and_failures_kept() {
         assert!((v.expect("scored") - 0.5).abs() < 1e-12);
     }
     assert!(counters.max_in_flight.load(Ordering::SeqCst) <= 2);
+    assert_eq!(
+        counters.egos.load(Ordering::SeqCst),
+        1,
+        "ok1's ego was sent"
+    );
+    // The canned plans swerve 0.5 m in the first step: infeasible whatever the start; from rest
+    // (all but ok1) their first 2.2 m/s also need 8.9 m/s².
+    let k = report.kinematics.as_ref().expect("a feasibility report");
+    assert_eq!((k.all.plans, k.all.infeasible), (4, 4));
+    assert_eq!(k.all.violations[&ViolationKind::HeadingChange], 4);
+    assert_eq!(
+        k.all.violations[&ViolationKind::LongitudinalAcceleration],
+        3
+    );
+    let urgent = &k.by_emotion["urgent"];
+    assert_eq!((urgent.plans, urgent.infeasible_pct), (2, Some(100.0)));
+    assert_eq!(
+        urgent.violations[&ViolationKind::LongitudinalAcceleration],
+        1
+    );
+    assert_eq!(k.by_emotion["unknown"].plans, 2);
     // Every sample but the unreadable image reached the server.
     assert_eq!(counters.requests.load(Ordering::SeqCst), 6);
     let messages: Vec<(Option<usize>, &str)> = report

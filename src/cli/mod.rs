@@ -37,7 +37,8 @@ pub enum Command {
     /// Generate text from a prompt or a multimodal conversation file.
     Generate(generate::GenerateArgs),
     /// Plan a trajectory from a camera image and a spoken command (the demo model without --model).
-    Plan(plan::PlanArgs),
+    /// Boxed: the largest arguments by far (every sampling, pixel and kinematic flag).
+    Plan(Box<plan::PlanArgs>),
     /// Log-mel features (and, with --model, audio embeddings) of a WAV or raw PCM file.
     AudioFeatures(audio_features::AudioFeaturesArgs),
     /// Preprocess images / frames and run the vision encoder.
@@ -60,7 +61,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Inspect(args) => inspect::run(args),
         Command::Generate(args) => generate::run(args),
-        Command::Plan(args) => plan::run(args),
+        Command::Plan(args) => plan::run(*args),
         Command::AudioFeatures(args) => audio_features::run(args),
         Command::ImageFeatures(args) => image_features::run(args),
         Command::Arousal(args) => arousal::run(args),

@@ -23,7 +23,8 @@ pub enum SessionStep {
     /// Open a command on the prefix of `prefix`.
     Start {
         prefix: PrefixSpec,
-        command: CommandSpec,
+        /// Boxed: with its ego state, far larger than the other steps.
+        command: Box<CommandSpec>,
     },
     /// Mono samples of the open command, at its input rate.
     Audio(Vec<f32>),
@@ -101,7 +102,7 @@ impl SessionJob {
         Ok(match &self.step {
             SessionStep::Prefix(spec) => StepReport::Prefix(session.prepare_prefix(p, spec)?),
             SessionStep::Start { prefix, command } => {
-                StepReport::Started(session.start_command(p, prefix, command.clone())?)
+                StepReport::Started(session.start_command(p, prefix, (**command).clone())?)
             }
             SessionStep::Audio(samples) => StepReport::Audio {
                 rows_cached: session.push_audio(p, samples)?,

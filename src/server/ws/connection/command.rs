@@ -159,7 +159,7 @@ impl Connection {
         self.steps.push(Step {
             step: SessionStep::Start {
                 prefix: command.prefix.clone(),
-                command: spec,
+                command: Box::new(spec),
             },
             command: Some(command.id.clone()),
             deadline: None,
