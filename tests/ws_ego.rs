@@ -11,14 +11,23 @@ use std::sync::Arc;
 use candle_core::Device;
 use echovla::engine::PipelineBackend;
 use echovla::pipeline::Pipeline;
+use echovla::plan::kinematics::{InfeasiblePolicy, PlanCheckConfig};
 use echovla::server::ServerConfig;
 use serde_json::json;
 use server_support::TestServer;
 use ws_support::*;
 
 async fn demo_server() -> TestServer {
-    let server = TestServer::start(ServerConfig::default(), || {
-        let pipeline = Pipeline::demo(&Device::Cpu).map_err(|e| e.to_string())?;
+    demo_server_with(InfeasiblePolicy::Pass).await
+}
+
+async fn demo_server_with(on_infeasible: InfeasiblePolicy) -> TestServer {
+    let server = TestServer::start(ServerConfig::default(), move || {
+        let mut pipeline = Pipeline::demo(&Device::Cpu).map_err(|e| e.to_string())?;
+        pipeline.plan_checks = PlanCheckConfig {
+            on_infeasible,
+            ..PlanCheckConfig::default()
+        };
         PipelineBackend::new(pipeline).map_err(|e| e.to_string())
     })
     .await;
@@ -130,6 +139,32 @@ async fn out_of_range_ego_states_get_error_events() {
     let plan = run_command(&mut c, "c2", json!({}), json!({})).await;
     assert_eq!(plan["type"], "plan", "{plan}");
     assert_eq!(plan["plan"]["checks"]["initial_state"], "rest");
+    c.close().await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rejected_plan_is_an_error_event_and_the_session_goes_on() {
+    let server = demo_server_with(InfeasiblePolicy::Reject).await;
+    let spec = Arc::new(WsSpec::load());
+    let (mut c, _) = Client::open(&server.base, spec).await;
+    c.frame(fixture(IMAGE), 0.5).await;
+    let e = run_command(&mut c, "c1", json!({}), json!({})).await;
+    assert_eq!(
+        (e["type"].as_str(), e["code"].as_str()),
+        (Some("error"), Some("infeasible_plan")),
+        "{e}"
+    );
+    assert_eq!(e["id"], "c1");
+    assert!(
+        e["message"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("kinematically infeasible"),
+        "{e}"
+    );
+    c.send(json!({"type": "ping"})).await;
+    assert_eq!(c.until("pong").await["type"], "pong");
     c.close().await;
     server.stop().await;
 }

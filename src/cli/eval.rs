@@ -21,16 +21,18 @@ use crate::plan::remote::{run_dataset, DatasetSample, RemoteConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
-    /// Predictions (JSON Lines: token, trajectory).
+    /// Predictions (JSON Lines: token, trajectory, emotion?).
     #[arg(long, requires = "gt", conflicts_with_all = ["server", "dataset"])]
     pub pred: Option<PathBuf>,
-    /// Ground truth (JSON Lines: token, trajectory, mask?, objects?).
+    /// Ground truth (JSON Lines: token, trajectory, mask?, objects?, ego?: the kinematic check's
+    /// starting state, as /v1/plan's `ego`).
     #[arg(long, requires = "pred")]
     pub gt: Option<PathBuf>,
     /// Base URL of a running echovla server; every dataset sample goes to URL/v1/plan.
     #[arg(long, requires = "dataset")]
     pub server: Option<String>,
-    /// Dataset (JSON Lines: token, image, audio, prompt?, trajectory, objects?).
+    /// Dataset (JSON Lines: token, image, audio, prompt?, trajectory, objects?, ego?: sent as the
+    /// request's `ego`).
     #[arg(long, requires = "server")]
     pub dataset: Option<PathBuf>,
     /// Requests in flight at once.
