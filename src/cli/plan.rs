@@ -10,7 +10,7 @@ use clap::Args;
 use super::checks::{read_ego, PlanCheckArgs};
 use super::common::{load_pipeline, read_media, ModelArgs, PixelArgs, SamplingArgs};
 use crate::dump::Dump;
-use crate::pipeline::request::{AudioInput, PlanRequest, RequestOptions};
+use crate::pipeline::request::{AudioInput, PlanInputs, PlanRequest, RequestOptions};
 use crate::pipeline::PlanOutput;
 use crate::plan::timing::InputTimes;
 use crate::prompt::conversation::PartKind;
@@ -114,8 +114,10 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
             constrain_cot,
             ..args.pixels.options(args.sampling.options(512)?)
         },
-        ego: args.ego.as_deref().map(read_ego).transpose()?,
-        times,
+        inputs: PlanInputs {
+            ego: args.ego.as_deref().map(read_ego).transpose()?,
+            times,
+        },
     };
     let mut dump = args.dump.as_ref().map(|_| Dump::new());
     let stream = !args.json;

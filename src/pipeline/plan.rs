@@ -61,14 +61,10 @@ impl Pipeline {
         let conversation = self.plan_conversation(req, audio.as_ref().map(|(_, c)| c.clone()))?;
         let generation = self.run(&conversation, &req.options, dump, on_text)?;
         let audio = audio.as_ref().map(|(input, clip)| (clip, origin(input)));
-        let inputs = PlanInputs {
-            ego: req.ego.clone(),
-            times: req.times,
-        };
         self.finish_plan(
             generation,
             audio.as_ref().map(|(c, o)| (*c, o.as_str())),
-            &inputs,
+            &req.inputs,
         )
     }
 
@@ -135,7 +131,10 @@ impl Pipeline {
             (None, true) => None,
         };
         let audio = audio.map(|clip| Part::Audio(MediaInput::Audio(AudioInput::Samples(clip))));
-        let text = Part::Text(driving_user_text(req.prompt.as_deref(), req.ego.as_ref())?);
+        let text = Part::Text(driving_user_text(
+            req.prompt.as_deref(),
+            req.inputs.ego.as_ref(),
+        )?);
         let order = req
             .order
             .clone()

@@ -78,17 +78,17 @@ pub struct PlanRequest {
     /// Order of the user turn's parts; image (or video), audio, text by default.
     pub order: Option<Vec<PartKind>>,
     pub options: RequestOptions,
-    /// The car's state at the frame (validated): rendered into the user text, the start of the
-    /// kinematic check.
-    pub ego: Option<EgoState>,
-    /// The inputs' timestamps, echoed in `plan.timing`.
-    pub times: InputTimes,
+    /// The ego state (rendered into the user text) and timestamps.
+    pub inputs: PlanInputs,
 }
 
-/// What a plan is made from besides the model's text: checked against and echoed in the plan.
+/// What a plan is made from besides media and text: echoed in the plan, and the start of its
+/// kinematic check.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PlanInputs {
+    /// The car's state at the frame (validated).
     pub ego: Option<EgoState>,
+    /// The inputs' timestamps, echoed in `plan.timing`.
     pub times: InputTimes,
 }
 

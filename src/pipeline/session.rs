@@ -605,7 +605,10 @@ fn driving_conversation(
         audio: Some(AudioInput::Samples(placeholder.clone())),
         prompt: prompt.map(str::to_string),
         system: spec.system.clone(),
-        ego: ego.cloned(),
+        inputs: PlanInputs {
+            ego: ego.cloned(),
+            ..PlanInputs::default()
+        },
         ..PlanRequest::default()
     };
     let conversation = p.plan_conversation(&req, Some(placeholder))?;

@@ -9,7 +9,7 @@ use super::error::ApiError;
 use super::limits::Limits;
 use super::media::{check_image, decode_audio};
 use crate::generate::SamplingParams;
-use crate::pipeline::request::{PlanRequest, RequestOptions};
+use crate::pipeline::request::{PlanInputs, PlanRequest, RequestOptions};
 use crate::pipeline::GenerateOptions;
 use crate::plan::ego::EgoState;
 use crate::plan::timing::InputTimes;
@@ -193,8 +193,7 @@ pub fn check_plan(raw: RawPlan, limits: &Limits) -> Result<(PlanRequest, Instant
         system: raw.system,
         order: None,
         options: checked.options,
-        ego,
-        times,
+        inputs: PlanInputs { ego, times },
     };
     Ok((request, checked.deadline))
 }
