@@ -53,10 +53,12 @@ fn measure(name: &str, p: &Pipeline, lengths: &[usize]) {
     for &l in lengths {
         // Ordinary text ids (below the special tokens at the top of a real vocabulary; the demo's
         // 256 byte tokens), deterministic.
-        let ordinary = if vocab > 2000 { vocab - 1000 } else { vocab.min(256) };
-        let ids: Vec<u32> = (0..l as u32)
-            .map(|i| (i * 7919 + 13) % ordinary)
-            .collect();
+        let ordinary = if vocab > 2000 {
+            vocab - 1000
+        } else {
+            vocab.min(256)
+        };
+        let ids: Vec<u32> = (0..l as u32).map(|i| (i * 7919 + 13) % ordinary).collect();
         let embeds = match p.thinker.text.embed(&ids) {
             Ok(e) => e,
             Err(e) => return eprintln!("{name}: embedding failed: {e}"),

@@ -14,6 +14,7 @@ use axum::routing::post;
 use axum::{Json, Router};
 use echovla::cli::eval::{report_from_server, EvalArgs};
 use echovla::plan::eval::{CollisionProtocol, Convention, EvalReport};
+use echovla::plan::kinematics::ViolationKind;
 use echovla::plan::remote::MAX_BUSY_RETRIES;
 use serde_json::{json, Value};
 
@@ -36,6 +37,8 @@ struct Counters {
     in_flight: AtomicUsize,
     max_in_flight: AtomicUsize,
     requests: AtomicUsize,
+    /// Requests whose `ego` part was a valid ego state.
+    egos: AtomicUsize,
 }
 
 impl Counters {
@@ -46,6 +49,7 @@ impl Counters {
             in_flight: AtomicUsize::new(0),
             max_in_flight: AtomicUsize::new(0),
             requests: AtomicUsize::new(0),
+            egos: AtomicUsize::new(0),
         })
     }
 
@@ -87,6 +91,9 @@ async fn plan_by_prompt(c: &Counters, mut form: Multipart) -> (StatusCode, Json<
             "image" => image = Some(bytes),
             "audio" => audio = Some(bytes),
             "prompt" => prompt = String::from_utf8_lossy(&bytes).into_owned(),
+            "ego" if serde_json::from_slice::<echovla::plan::ego::EgoState>(&bytes).is_ok() => {
+                c.egos.fetch_add(1, Ordering::SeqCst);
+            }
             _ => {}
         }
     }
@@ -113,9 +120,13 @@ async fn plan_by_prompt(c: &Counters, mut form: Multipart) -> (StatusCode, Json<
             let waypoints: Vec<Value> = (1..=6)
                 .map(|k| json!({"t": 0.5 * k as f64, "x": k as f64, "y": 0.5}))
                 .collect();
+            let mut plan = json!({"waypoints": waypoints});
+            if prompt == "ok1" || prompt == "ok2" {
+                plan["emotion"] = json!("urgent");
+            }
             (
                 StatusCode::OK,
-                Json(json!({"text": "Trajectory: ...", "plan": {"waypoints": waypoints}})),
+                Json(json!({"text": "Trajectory: ...", "plan": plan})),
             )
         }
     }
@@ -156,8 +167,14 @@ fn server_samples_are_scored_and_failures_kept() {
     let straight = "[[1,0],[2,0],[3,0],[4,0],[5,0],[6,0]]";
     let mut lines = Vec::new();
     for token in ["ok1", "ok2", "fail", "ok3", "noplan", "ok4"] {
+        // Only ok1 knows it is already moving at the plan's 2 m/s.
+        let ego = if token == "ok1" {
+            r#", "ego": {"speed_mps": 2.0, "acceleration_mps2": 0.0, "yaw_rate_rps": 0.0}"#
+        } else {
+            ""
+        };
         lines.push(format!(
-            r#"{{"token": "{token}", "image": "media/cam.jpg", "audio": "media/cmd.wav", "prompt": "{token}", "trajectory": {straight}}}"#
+            r#"{{"token": "{token}", "image": "media/cam.jpg", "audio": "media/cmd.wav", "prompt": "{token}", "trajectory": {straight}{ego}}}"#
         ));
     }
     lines.insert(2, "{broken".into());
@@ -179,6 +196,7 @@ fn server_samples_are_scored_and_failures_kept() {
         collision: CollisionProtocol::Box,
         name: "Ours".into(),
         json: true,
+        kinematics: Default::default(),
     };
     let report = report_from_server(&args.server, &dataset, &args).expect("the evaluation runs");
     assert_eq!(report.samples, 4);
@@ -186,6 +204,27 @@ fn server_samples_are_scored_and_failures_kept() {
         assert!((v.expect("scored") - 0.5).abs() < 1e-12);
     }
     assert!(counters.max_in_flight.load(Ordering::SeqCst) <= 2);
+    assert_eq!(
+        counters.egos.load(Ordering::SeqCst),
+        1,
+        "ok1's ego was sent"
+    );
+    // The canned plans swerve 0.5 m in the first step: infeasible whatever the start; from rest
+    // (all but ok1) their first 2.2 m/s also need 8.9 m/s².
+    let k = report.kinematics.as_ref().expect("a feasibility report");
+    assert_eq!((k.all.plans, k.all.infeasible), (4, 4));
+    assert_eq!(k.all.violations[&ViolationKind::HeadingChange], 4);
+    assert_eq!(
+        k.all.violations[&ViolationKind::LongitudinalAcceleration],
+        3
+    );
+    let urgent = &k.by_emotion["urgent"];
+    assert_eq!((urgent.plans, urgent.infeasible_pct), (2, Some(100.0)));
+    assert_eq!(
+        urgent.violations[&ViolationKind::LongitudinalAcceleration],
+        1
+    );
+    assert_eq!(k.by_emotion["unknown"].plans, 2);
     // Every sample but the unreadable image reached the server.
     assert_eq!(counters.requests(), 6);
     let messages: Vec<(Option<usize>, &str)> = report
@@ -245,6 +284,7 @@ fn unreachable_server_fails_every_sample_visibly() {
         collision: CollisionProtocol::Occupancy,
         name: "x".into(),
         json: false,
+        kinematics: Default::default(),
     };
     let report = report_from_server(&args.server, &dataset, &args).expect("the evaluation runs");
     assert_eq!(report.samples, 0);
@@ -291,6 +331,7 @@ fn eval_over(
         collision: CollisionProtocol::Box,
         name: "Ours".into(),
         json: true,
+        kinematics: Default::default(),
     };
     let report = report_from_server(urls, dataset, &args).expect("the evaluation runs");
     let kept = std::fs::read_to_string(&results)

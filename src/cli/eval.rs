@@ -1,7 +1,9 @@
 //! `echovla eval`: open-loop L2 / collision (EVAL.md), from files (`--pred P --gt G`) or by running a
 //! dataset through servers (`--server URL[,URL…] --dataset D`: one server, a proxy, or several
 //! replicas, each kept busy); prints the paper's Table I as markdown, or the report as JSON with
-//! `--json`.
+//! `--json`. Every predicted trajectory is also checked kinematically from its sample's `ego`
+//! (`plan::feasibility`): the share of infeasible plans and their violations by kind, per emotion
+//! (the prediction's `emotion`, or the server plan's).
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -9,18 +11,22 @@ use std::time::Duration;
 use anyhow::{bail, Context};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use super::checks::KinematicArgs;
 use crate::plan::eval::{
     evaluate, markdown_table, read_jsonl, CollisionProtocol, Convention, EvalReport, GroundTruth,
     Prediction,
 };
+use crate::plan::feasibility::{self, feasibility};
+use crate::plan::kinematics::KinematicLimits;
 use crate::plan::remote::{run_dataset, DatasetSample, RemoteConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
-    /// Predictions (JSON Lines: token, trajectory).
+    /// Predictions (JSON Lines: token, trajectory, emotion?).
     #[arg(long, requires = "gt", conflicts_with_all = ["server", "dataset"])]
     pub pred: Option<PathBuf>,
-    /// Ground truth (JSON Lines: token, trajectory, mask?, objects?).
+    /// Ground truth (JSON Lines: token, trajectory, mask?, objects?, ego?: the kinematic check's
+    /// starting state, as /v1/plan's `ego`).
     #[arg(long, requires = "pred")]
     pub gt: Option<PathBuf>,
     /// Base URL of a running echovla server (or of a proxy in front of several); every dataset
@@ -28,7 +34,8 @@ pub struct EvalArgs {
     /// each with --concurrency requests in flight.
     #[arg(long, requires = "dataset", value_delimiter = ',', num_args = 1..)]
     pub server: Vec<String>,
-    /// Dataset (JSON Lines: token, image, audio, prompt?, trajectory, objects?).
+    /// Dataset (JSON Lines: token, image, audio, prompt?, trajectory, objects?, ego?: sent as the
+    /// request's `ego`).
     #[arg(long, requires = "server")]
     pub dataset: Option<PathBuf>,
     /// Requests in flight at once, per --server URL.
@@ -52,13 +59,19 @@ pub struct EvalArgs {
     pub name: String,
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub kinematics: KinematicArgs,
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let report = match (&args.pred, &args.gt, args.server.as_slice(), &args.dataset) {
-        (Some(pred), Some(gt), [], None) => {
-            report_from_files(pred, gt, args.convention, args.collision)?
-        }
+        (Some(pred), Some(gt), [], None) => report_from_files(
+            pred,
+            gt,
+            args.convention,
+            args.collision,
+            &args.kinematics.limits()?,
+        )?,
         (None, None, [_, ..], Some(dataset)) => report_from_server(&args.server, dataset, &args)?,
         _ => bail!("give either --pred and --gt, or --server and --dataset"),
     };
@@ -69,6 +82,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         );
     } else {
         print!("{}", markdown_table(&[(&args.name, &report)]));
+        if let Some(kinematics) = &report.kinematics {
+            print!("\n{}", feasibility::markdown_table(kinematics));
+        }
         for p in &report.problems {
             let line = p.line.map_or(String::new(), |l| format!(":{l}"));
             let token = p
@@ -91,19 +107,22 @@ pub fn report_from_files(
     gt: &Path,
     convention: Convention,
     protocol: CollisionProtocol,
+    limits: &KinematicLimits,
 ) -> anyhow::Result<EvalReport> {
     let (pred_name, gt_name) = (pred.display().to_string(), gt.display().to_string());
     let (truths, mut problems) = read_jsonl::<GroundTruth>(&read(gt)?, &gt_name);
     let (predictions, pred_problems) = read_jsonl::<Prediction>(&read(pred)?, &pred_name);
     problems.extend(pred_problems);
-    Ok(evaluate(
+    let mut report = evaluate(
         &predictions,
         &truths,
         convention,
         protocol,
         (&pred_name, &gt_name),
         problems,
-    ))
+    );
+    report.kinematics = Some(feasibility(&predictions, &truths, limits));
+    Ok(report)
 }
 
 /// Runs every dataset sample through the servers at `urls`, writes `--results` if asked (each line
@@ -117,6 +136,7 @@ pub fn report_from_server(
         bail!("--server needs at least one URL");
     }
     let name = dataset.display().to_string();
+    let limits = args.kinematics.limits()?;
     let (samples, mut problems) = read_jsonl::<DatasetSample>(&read(dataset)?, &name);
     let cfg = RemoteConfig {
         urls: urls.to_vec(),
@@ -195,5 +215,7 @@ pub fn report_from_server(
         !(p.message == "no prediction for this token"
             && p.token.as_deref().is_some_and(|t| failed.contains(&t)))
     });
+    // Checked here, by this run's limits, whatever limits the server applied.
+    report.kinematics = Some(feasibility(&predictions, &truths, &limits));
     Ok(report)
 }

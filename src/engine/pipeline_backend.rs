@@ -11,12 +11,15 @@ use super::task::{Completion, Task};
 use crate::generate::FinishReason;
 use crate::pipeline::session::{SessionJob, StepReport};
 use crate::pipeline::{Pipeline, PipelineError, RequestLimits, Sequence, WAYPOINT_SPACING_S};
+use crate::plan::ego::EgoState;
 use crate::plan::PlanParser;
 
 pub struct PipelineBackend {
     pipeline: Pipeline,
     parser: PlanParser,
     sequences: HashMap<SequenceId, Sequence>,
+    /// The ego state of each chat sequence (a plan request's travels in its sequence).
+    chat_ego: HashMap<SequenceId, Option<EgoState>>,
 }
 
 impl PipelineBackend {
@@ -27,6 +30,7 @@ impl PipelineBackend {
             pipeline,
             parser,
             sequences: HashMap::new(),
+            chat_ego: HashMap::new(),
         })
     }
 }
@@ -60,9 +64,12 @@ impl Backend for PipelineBackend {
             Task::Chat {
                 conversation,
                 options,
+                ego,
             } => {
                 let generation = self.pipeline.run(conversation, options, None, on_text)?;
-                let plan = self.parser.parse(&generation.text);
+                let mut plan = self.parser.parse(&generation.text);
+                plan.ego = ego.clone();
+                self.pipeline.check_plan(&mut plan, ego.as_ref())?;
                 Ok(Completion { generation, plan })
             }
             Task::Session(job) => Err(PipelineError::InvalidRequest(format!(
@@ -88,7 +95,12 @@ impl Batcher for PipelineBackend {
             Task::Chat {
                 conversation,
                 options,
-            } => self.pipeline.start_chat(conversation, options)?,
+                ego,
+            } => {
+                let sequence = self.pipeline.start_chat(conversation, options)?;
+                self.chat_ego.insert(id, ego.clone());
+                sequence
+            }
             Task::Session(job) => {
                 return Err(PipelineError::InvalidRequest(format!(
                     "session step {} sent as a sequence",
@@ -163,10 +175,16 @@ impl Batcher for PipelineBackend {
             .sequences
             .remove(&id)
             .ok_or_else(|| PipelineError::InvalidRequest(format!("no sequence {id}")))?;
+        let ego = self.chat_ego.remove(&id).flatten();
         let out = self.pipeline.finish_sequence(seq, reason)?;
         let plan = match out.plan {
             Some(plan) => plan,
-            None => self.parser.parse(&out.generation.text),
+            None => {
+                let mut plan = self.parser.parse(&out.generation.text);
+                plan.ego = ego.clone();
+                self.pipeline.check_plan(&mut plan, ego.as_ref())?;
+                plan
+            }
         };
         Ok((
             Completion {
@@ -179,5 +197,6 @@ impl Batcher for PipelineBackend {
 
     fn discard(&mut self, id: SequenceId) {
         self.sequences.remove(&id);
+        self.chat_ego.remove(&id);
     }
 }

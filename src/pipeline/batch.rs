@@ -10,7 +10,7 @@ use candle_core::Tensor;
 use super::decoding::DecodeState;
 use super::multimodal::PreparedPrompt;
 use super::plan::PlanOutput;
-use super::request::{Conversation, PlanRequest, RequestOptions};
+use super::request::{Conversation, PlanInputs, PlanRequest, RequestOptions};
 use super::{media, GenerateOutput, Pipeline, PipelineError, Timings};
 use crate::audio::wav::AudioClip;
 use crate::generate::FinishReason;
@@ -22,8 +22,12 @@ use crate::model::thinker::PREFILL_CHUNK_TOKENS;
 enum Finish {
     /// A chat generation: the text only (the engine parses it as a plan).
     Chat,
-    /// A driving request: the plan, with the command's acoustic arousal.
-    Plan { audio: Option<(AudioClip, String)> },
+    /// A driving request: the plan, with the command's acoustic arousal and the inputs (ego state,
+    /// timestamps) it was made from.
+    Plan {
+        audio: Option<(AudioClip, String)>,
+        inputs: PlanInputs,
+    },
 }
 
 /// One request being served by batched decoding.
@@ -99,7 +103,8 @@ impl Pipeline {
         let conversation = self.plan_conversation(req, audio.as_ref().map(|(_, c)| c.clone()))?;
         let prompt = self.prepare_prompt(&conversation, &req.options, None)?;
         let audio = audio.map(|(input, clip)| (clip, super::plan::origin(input)));
-        self.sequence(prompt, &req.options, Finish::Plan { audio })
+        let inputs = req.inputs.clone();
+        self.sequence(prompt, &req.options, Finish::Plan { audio, inputs })
     }
 
     fn sequence(
@@ -231,10 +236,11 @@ impl Pipeline {
                 plan: None,
                 tail,
             }),
-            Finish::Plan { audio } => {
+            Finish::Plan { audio, inputs } => {
                 let PlanOutput { generation, plan } = self.finish_plan(
                     generation,
                     audio.as_ref().map(|(clip, origin)| (clip, origin.as_str())),
+                    &inputs,
                 )?;
                 Ok(SequenceOutput {
                     generation,

@@ -26,6 +26,11 @@ pub enum PipelineError {
         max_new_tokens: usize,
         context_tokens: usize,
     },
+    #[error(transparent)]
+    Template(#[from] crate::prompt::text_template::TextTemplateError),
+    /// A plan refused by its kinematic check (`--on-infeasible reject`).
+    #[error(transparent)]
+    InfeasiblePlan(crate::plan::kinematics::KinematicsError),
     #[error("model computation failed: {0}")]
     Compute(#[from] candle_core::Error),
     #[error(transparent)]
@@ -64,6 +69,7 @@ impl PipelineError {
             PipelineError::InvalidRequest(_)
                 | PipelineError::LimitExceeded(_)
                 | PipelineError::ContextTooLong { .. }
+                | PipelineError::InfeasiblePlan(_)
                 | PipelineError::Audio(_)
                 | PipelineError::Resample(_)
                 | PipelineError::Features(_)

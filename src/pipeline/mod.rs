@@ -4,6 +4,7 @@
 mod batch;
 mod decoding;
 mod demo;
+pub mod driving_prompt;
 mod error;
 pub mod media;
 mod multimodal;
@@ -53,6 +54,8 @@ pub struct Pipeline {
     pub dtype: DType,
     /// The coordinate frame the model writes its trajectories in.
     pub plan_frame: crate::plan::Frame,
+    /// The kinematic check of every parsed plan: its limits and what an infeasible plan gets.
+    pub plan_checks: crate::plan::kinematics::PlanCheckConfig,
     grammar: std::sync::OnceLock<Result<CompiledGrammar, String>>,
 }
 
@@ -124,6 +127,7 @@ impl Pipeline {
             device: device.clone(),
             dtype: ckpt.dtype,
             plan_frame: Default::default(),
+            plan_checks: Default::default(),
             grammar: Default::default(),
         })
     }

@@ -3,6 +3,8 @@
 //! front end (CLI, HTTP, WebSocket) shares one path and one set of limits.
 
 use crate::audio::wav::{AudioClip, PcmFormat};
+use crate::plan::ego::EgoState;
+use crate::plan::timing::InputTimes;
 use crate::prompt::conversation::{Message, PartKind};
 
 use super::GenerateOptions;
@@ -76,6 +78,18 @@ pub struct PlanRequest {
     /// Order of the user turn's parts; image (or video), audio, text by default.
     pub order: Option<Vec<PartKind>>,
     pub options: RequestOptions,
+    /// The ego state (rendered into the user text) and timestamps.
+    pub inputs: PlanInputs,
+}
+
+/// What a plan is made from besides media and text: echoed in the plan, and the start of its
+/// kinematic check.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PlanInputs {
+    /// The car's state at the frame (validated).
+    pub ego: Option<EgoState>,
+    /// The inputs' timestamps, echoed in `plan.timing`.
+    pub times: InputTimes,
 }
 
 /// Reads the files a conversation file refers to.

@@ -12,8 +12,11 @@ use futures::stream::FuturesUnordered;
 use futures::StreamExt;
 use serde::{Deserialize, Serialize};
 
+use super::ego::EgoState;
 use super::eval::{GroundTruth, Prediction, Problem};
 use super::geometry::OrientedBox;
+use super::kinematics::PlanChecks;
+use super::types::Emotion;
 
 /// One line of the dataset file (EVAL.md); paths are relative to the dataset file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -28,6 +31,9 @@ pub struct DatasetSample {
     pub mask: Option<Vec<bool>>,
     #[serde(default)]
     pub objects: Option<Vec<Vec<OrientedBox>>>,
+    /// Sent as the request's `ego` part; the start of the kinematic check.
+    #[serde(default)]
+    pub ego: Option<EgoState>,
 }
 
 impl DatasetSample {
@@ -37,6 +43,7 @@ impl DatasetSample {
             trajectory: self.trajectory.clone(),
             mask: self.mask.clone(),
             objects: self.objects.clone(),
+            ego: self.ego.clone(),
         }
     }
 }
@@ -50,6 +57,12 @@ pub struct SampleResult {
     pub waypoints: Option<Vec<[f64; 2]>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub text: Option<String>,
+    /// The emotion in the server's plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub emotion: Option<Emotion>,
+    /// The server's own kinematic check of the plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checks: Option<PlanChecks>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     pub latency_ms: f64,
@@ -65,6 +78,7 @@ impl SampleResult {
             (Some(w), None) => Ok(Prediction {
                 token: self.token.clone(),
                 trajectory: w.clone(),
+                emotion: self.emotion,
             }),
             (_, error) => Err(Problem {
                 file: dataset.into(),
@@ -114,8 +128,6 @@ enum RequestError {
     #[error("{0}")]
     Failed(String),
 }
-
-type Answer = (Option<String>, Vec<[f64; 2]>);
 
 /// A sample waiting for a server, with how often a full queue has sent it back.
 #[derive(Clone, Copy)]
@@ -283,11 +295,13 @@ impl<'a> Dispatch<'a> {
         s.in_flight -= 1;
         let (line, token) = (queued.line, &queued.sample.token);
         match outcome {
-            Ok((text, waypoints)) => Some(SampleResult {
+            Ok(answer) => Some(SampleResult {
                 line,
                 token: token.clone(),
-                waypoints: Some(waypoints),
-                text,
+                waypoints: Some(answer.waypoints),
+                text: answer.text,
+                emotion: answer.emotion,
+                checks: answer.checks,
                 error: None,
                 latency_ms,
                 server: Some(s.url.clone()),
@@ -345,6 +359,8 @@ fn failed(
         token: token.into(),
         waypoints: None,
         text: None,
+        emotion: None,
+        checks: None,
         error: Some(message),
         latency_ms,
         server,
@@ -364,6 +380,18 @@ struct ResponsePlan {
     waypoints: Option<Vec<ResponseWaypoint>>,
     #[serde(default)]
     error: Option<String>,
+    #[serde(default)]
+    emotion: Option<Emotion>,
+    #[serde(default)]
+    checks: Option<PlanChecks>,
+}
+
+/// What a sample's answer contributes to the evaluation.
+struct Answer {
+    text: Option<String>,
+    waypoints: Vec<[f64; 2]>,
+    emotion: Option<Emotion>,
+    checks: Option<PlanChecks>,
 }
 
 #[derive(Deserialize)]
@@ -393,6 +421,11 @@ async fn request(
             RequestError::Unavailable(message)
         }
     };
+    if let Some(ego) = &sample.ego {
+        let json = serde_json::to_string(ego)
+            .map_err(|e| RequestError::Failed(format!("serialising ego: {e}")))?;
+        form = form.text("ego", json);
+    }
     let response = client
         .post(endpoint)
         .multipart(form)
@@ -420,7 +453,12 @@ async fn request(
     let parsed: PlanResponse = serde_json::from_str(&body)
         .map_err(|e| RequestError::Failed(format!("the response is not a plan response: {e}")))?;
     match parsed.plan.waypoints {
-        Some(w) => Ok((parsed.text, w.iter().map(|p| [p.x, p.y]).collect())),
+        Some(w) => Ok(Answer {
+            text: parsed.text,
+            waypoints: w.iter().map(|p| [p.x, p.y]).collect(),
+            emotion: parsed.plan.emotion,
+            checks: parsed.plan.checks,
+        }),
         None => Err(RequestError::Failed(format!(
             "the plan has no waypoints: {}",
             parsed.plan.error.as_deref().unwrap_or("no reason given")
