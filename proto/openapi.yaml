@@ -5,11 +5,16 @@ info:
   summary: Driving plans from a camera image and a spoken command, on a Qwen2.5-Omni-based VLA.
   description: |
     Every error is a JSON `Error` body. Status codes: 400 malformed request (syntax, encoding,
-    unknown or missing fields), 413 a limit exceeded (body, audio duration, image pixels, frames,
+    unknown or missing fields), 401 API key missing or wrong, 413 a limit exceeded (body, audio duration, image pixels, frames,
     text), 415 wrong Content-Type or unsupported media format, 422 well-formed but unusable (corrupt
     media, options out of range), 429 queue full (with `Retry-After`), 503 model loading, failed or
     server draining, 504 the request's deadline passed, 500 only for the server's own faults.
     Every response carries `x-request-id` (the client's, if it sent one).
+
+    With an API key configured (`--api-key` / `ECHOVLA_API_KEY`) every route but `/health` (the
+    `/v1/stream` WebSocket upgrade included) needs `Authorization: Bearer <key>`; without it the
+    answer is 401 `unauthorized` with `WWW-Authenticate: Bearer`. CORS headers are sent only for the
+    origins given with `--cors-origin`.
 
     Streaming responses are Server-Sent Events. An operation's `x-sse-events` maps each SSE event
     name (`message` when the event has no name) to the schema of its `data`; `x-sse-terminator` is
@@ -19,11 +24,19 @@ info:
     identifier: Apache-2.0
 servers:
   - url: http://127.0.0.1:8080
+security:
+  - {}
+  - apiKey: []
 paths:
   /v1/plan:
     post:
       operationId: createPlan
       summary: Plan a trajectory from a camera image (or frames), a spoken command and optional text.
+      description: |
+        A plan needs a command: `audio` (the spoken command) or a non-empty text `prompt`. A spoken
+        command also needs the camera (`image` or `frame` parts / `frames`). The text-only mode is a
+        `prompt` without `audio`: the camera is then optional. Anything else is 422 `unprocessable`
+        with a message naming what is missing.
       parameters:
         - name: stream
           in: query
@@ -45,6 +58,7 @@ paths:
             schema:
               $ref: '#/components/schemas/PlanJsonRequest'
       responses:
+        '401': { $ref: '#/components/responses/Unauthorized' }
         '200':
           description: The generated text and its parsed plan (or, with `stream=true`, an event stream).
           content:
@@ -80,6 +94,7 @@ paths:
             schema:
               $ref: '#/components/schemas/ChatCompletionRequest'
       responses:
+        '401': { $ref: '#/components/responses/Unauthorized' }
         '200':
           description: A chat completion (or, with `stream` true, chunks ending in `[DONE]`).
           content:
@@ -109,6 +124,7 @@ paths:
       operationId: listModels
       summary: The served model (OpenAI model list).
       responses:
+        '401': { $ref: '#/components/responses/Unauthorized' }
         '200':
           description: The model list.
           content:
@@ -132,6 +148,7 @@ paths:
       operationId: ready
       summary: Readiness; 200 once the model is loaded, 503 while loading, after a failed load, or draining.
       responses:
+        '401': { $ref: '#/components/responses/Unauthorized' }
         '200':
           description: Ready to serve.
           content:
@@ -152,6 +169,7 @@ paths:
         `echovla_cancellations_total{reason=client_gone|requested|deadline|shutdown}`,
         `echovla_jobs_total{outcome=ok|client_error|server_error|cancelled|panicked}`.
       responses:
+        '401': { $ref: '#/components/responses/Unauthorized' }
         '200':
           description: Metrics.
           content:
@@ -159,7 +177,20 @@ paths:
               schema:
                 type: string
 components:
+  securitySchemes:
+    apiKey:
+      type: http
+      scheme: bearer
+      description: The server's `--api-key`; only when one is configured.
   responses:
+    Unauthorized:
+      description: An API key is configured and the request did not carry it (`Authorization`).
+      headers:
+        WWW-Authenticate:
+          schema: { type: string, const: Bearer }
+      content:
+        application/json:
+          schema: { $ref: '#/components/schemas/Error' }
     BadRequest:
       description: Malformed request (syntax, encoding, unknown or missing fields, bad base64, non-UTF-8 text).
       content:
@@ -181,7 +212,7 @@ components:
         application/json:
           schema: { $ref: '#/components/schemas/Error' }
     Unprocessable:
-      description: Well-formed but unusable (corrupt media, options out of range).
+      description: Well-formed but unusable (corrupt media, options out of range, a plan request with no command, or a spoken command without a camera image or frames).
       content:
         application/json:
           schema: { $ref: '#/components/schemas/Error' }
@@ -224,7 +255,7 @@ components:
           properties:
             code:
               type: string
-              enum: [invalid_request, request_timeout, payload_too_large, unsupported_media_type, unprocessable, not_found,
+              enum: [invalid_request, unauthorized, request_timeout, payload_too_large, unsupported_media_type, unprocessable, not_found,
                      model_not_found, method_not_allowed, queue_full, loading, model_unavailable,
                      shutting_down, deadline_exceeded, internal_error]
             message:

@@ -418,7 +418,13 @@ async fn one_documented_rule_per_limit() {
     assert_eq!(status, 415);
     // Float samples far beyond full scale are not audio.
     let loud = b64(&float_wav(&[0.1, 3e38, -0.2, 0.0]));
-    let (status, body, _) = post(&server, "/v1/plan", &json!({"audio": loud})).await;
+    let camera = b64(&png(28, 28));
+    let (status, body, _) = post(
+        &server,
+        "/v1/plan",
+        &json!({"image": camera, "audio": loud}),
+    )
+    .await;
     assert_eq!(status, 422, "{body}");
     assert!(message(&body).contains("not audio"), "{body}");
     // Chat: images up to --max-frames (16) pass; the 17th is 413.

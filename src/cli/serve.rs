@@ -10,7 +10,7 @@ use super::common::ModelArgs;
 use crate::engine::{Engine, EngineConfig, EngineState, PipelineBackend};
 use crate::pipeline::Pipeline;
 use crate::plan::Frame;
-use crate::server::{shutdown, Limits, Server, ServerConfig};
+use crate::server::{shutdown, ApiKey, Limits, Server, ServerConfig};
 
 #[derive(Debug, Args)]
 pub struct ServeArgs {
@@ -75,6 +75,12 @@ pub struct ServeArgs {
     /// On SIGINT/SIGTERM, in-flight requests may finish for this long before they are cancelled.
     #[arg(long, default_value_t = 30.0)]
     pub drain_timeout_s: f64,
+    /// Require `Authorization: Bearer <KEY>` on every route but /health (WebSocket included).
+    #[arg(long, env = "ECHOVLA_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// Allow browsers on this origin (repeatable; `*` for any). CORS is off without it.
+    #[arg(long = "cors-origin")]
+    pub cors_origins: Vec<String>,
     /// Log lines as JSON objects instead of text.
     #[arg(long)]
     pub log_json: bool,
@@ -108,7 +114,14 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         drain_timeout: seconds("--drain-timeout-s", args.drain_timeout_s)?,
         served_model_name: args.served_model_name.clone(),
         ws: args.ws.limits()?,
+        api_key: ApiKey::new(args.api_key.as_deref()),
+        cors_origins: args.cors_origins.clone(),
     };
+    // A bad origin is a startup error, not a silently open or closed server.
+    crate::server::auth::cors_layer(&config.cors_origins)?;
+    if !config.api_key.is_set() && !is_loopback(&args.host) {
+        tracing::warn!(host = %args.host, "serving beyond loopback without --api-key: anyone who can reach the port can use the model");
+    }
     let device = args.model.device()?;
     let load_options = args.model.load_options()?;
     let model = args.model.model.clone();
@@ -200,4 +213,12 @@ fn init_tracing(json: bool) {
     } else {
         builder.try_init()
     };
+}
+
+/// Whether a `--host` only accepts local connections.
+fn is_loopback(host: &str) -> bool {
+    host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
 }

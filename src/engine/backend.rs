@@ -32,7 +32,7 @@ pub trait Backend: Send + 'static {
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<StepReport, PipelineError> {
         let _ = (job, on_text);
-        Err(PipelineError::InvalidRequest(
+        Err(PipelineError::ServerFault(
             "this model backend has no streaming sessions".into(),
         ))
     }

@@ -17,8 +17,7 @@ pub struct PipelineBackend {
 
 impl PipelineBackend {
     pub fn new(pipeline: Pipeline) -> Result<Self, PipelineError> {
-        let parser = PlanParser::new(pipeline.plan_frame, WAYPOINT_SPACING_S)
-            .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
+        let parser = PlanParser::new(pipeline.plan_frame, WAYPOINT_SPACING_S)?;
         Ok(Self { pipeline, parser })
     }
 }
@@ -53,7 +52,7 @@ impl Backend for PipelineBackend {
                 let plan = self.parser.parse(&generation.text);
                 Ok(Completion { generation, plan })
             }
-            Task::Session(job) => Err(PipelineError::InvalidRequest(format!(
+            Task::Session(job) => Err(PipelineError::ServerFault(format!(
                 "session step {} sent as a request",
                 job.step.name()
             ))),

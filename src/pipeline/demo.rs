@@ -159,8 +159,7 @@ impl Pipeline {
     ) -> Result<Self, PipelineError> {
         let dtype = DType::F32;
         let vb = RandomBackend::var_builder(seed, dtype, device);
-        let thinker =
-            Thinker::new(&config.thinker, vb).map_err(|e| PipelineError::Weights(e.to_string()))?;
+        let thinker = Thinker::new(&config.thinker, vb)?;
         Ok(Self {
             name: name.to_string(),
             dir: None,

@@ -8,8 +8,19 @@ use crate::weights::WeightsError;
 pub enum PipelineError {
     #[error(transparent)]
     Load(#[from] WeightsError),
+    /// Kept for `Pipeline::load` until it moves to [`PipelineError::Model`] (which keeps the source).
     #[error("loading weights: {0}")]
     Weights(String),
+    /// Building the model from its weights (a missing tensor, a shape).
+    #[error("loading weights: {0}")]
+    Model(#[from] crate::model::thinker::ThinkerError),
+    /// The server's own fault, not the request's (a grammar that does not compile, a task sent to
+    /// the wrong entry point): 500 and counted as a server error.
+    #[error("server fault: {0}")]
+    ServerFault(String),
+    /// The plan parser's configuration (the server's, not the request's).
+    #[error("plan parser: {0}")]
+    PlanParser(#[from] crate::plan::PlanParserError),
     #[error(transparent)]
     Tokenizer(#[from] TokenizerError),
     #[error("{path}: {message}")]

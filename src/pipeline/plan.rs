@@ -66,8 +66,7 @@ impl Pipeline {
         generation: GenerateOutput,
         audio: Option<(&AudioClip, &str)>,
     ) -> Result<PlanOutput, PipelineError> {
-        let parser = PlanParser::new(self.plan_frame, WAYPOINT_SPACING_S)
-            .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
+        let parser = PlanParser::new(self.plan_frame, WAYPOINT_SPACING_S)?;
         let mut plan = parser.parse(&generation.text);
         if let Some((clip, origin)) = audio {
             match acoustic_arousal(

@@ -13,6 +13,8 @@ use crate::engine::{CancelReason, EngineError};
 pub enum ErrorKind {
     /// Malformed request: syntax, encoding, unknown or missing fields.
     InvalidRequest,
+    /// An API key is configured and the request did not carry it.
+    Unauthorized,
     /// The request body did not arrive in time.
     RequestTimeout,
     /// The body, an audio clip, an image or a frame count is over its limit.
@@ -37,6 +39,7 @@ impl ErrorKind {
     pub fn status(self) -> StatusCode {
         match self {
             ErrorKind::InvalidRequest => StatusCode::BAD_REQUEST,
+            ErrorKind::Unauthorized => StatusCode::UNAUTHORIZED,
             ErrorKind::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
             ErrorKind::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             ErrorKind::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -55,6 +58,7 @@ impl ErrorKind {
     pub fn code(self) -> &'static str {
         match self {
             ErrorKind::InvalidRequest => "invalid_request",
+            ErrorKind::Unauthorized => "unauthorized",
             ErrorKind::RequestTimeout => "request_timeout",
             ErrorKind::PayloadTooLarge => "payload_too_large",
             ErrorKind::UnsupportedMediaType => "unsupported_media_type",

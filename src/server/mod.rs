@@ -5,6 +5,7 @@
 //! status in one place; `metrics` keeps this server's Prometheus series; `shutdown` drains on
 //! SIGINT/SIGTERM.
 
+pub mod auth;
 mod body;
 mod chat_api;
 pub mod conn;
@@ -33,8 +34,10 @@ use tower::ServiceBuilder;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::{DefaultOnResponse, TraceLayer};
 
+pub use auth::ApiKey;
 pub use limits::Limits;
 pub use metrics::Metrics;
+pub use plan_api::parse_plan_json;
 
 use crate::engine::{Backend, CancelReason, Engine, EngineConfig};
 
@@ -48,6 +51,10 @@ pub struct ServerConfig {
     pub served_model_name: Option<String>,
     /// WebSocket sessions (`/v1/stream`).
     pub ws: ws::WsLimits,
+    /// Required on every route but `/health` when set.
+    pub api_key: ApiKey,
+    /// Origins browsers may call from; empty: no CORS headers (browsers refuse cross-origin calls).
+    pub cors_origins: Vec<String>,
 }
 
 impl Default for ServerConfig {
@@ -58,6 +65,8 @@ impl Default for ServerConfig {
             drain_timeout: Duration::from_secs(30),
             served_model_name: None,
             ws: ws::WsLimits::default(),
+            api_key: ApiKey::default(),
+            cors_origins: Vec::new(),
         }
     }
 }
@@ -71,6 +80,8 @@ pub struct AppState {
     pub ws: ws::WsState,
     served_model_name: Option<Arc<str>>,
     started_unix: u64,
+    api_key: ApiKey,
+    cors_origins: Arc<[String]>,
 }
 
 impl AppState {
@@ -109,6 +120,8 @@ impl Server {
                 ws: ws::WsState::new(config.ws),
                 served_model_name: config.served_model_name.map(Arc::from),
                 started_unix: unix_now(),
+                api_key: config.api_key,
+                cors_origins: config.cors_origins.into(),
             },
             drain_timeout: config.drain_timeout,
         }
@@ -186,6 +199,13 @@ pub fn router(state: AppState) -> Router {
     let body_limit = state.limits.max_body_bytes;
     let limits = state.limits.clone();
     let metrics = state.metrics.clone();
+    let api_key = state.api_key.clone();
+    // Checked when the server is configured (`echovla serve` refuses a bad origin); a bad one here
+    // means no CORS, the safe side.
+    let cors = auth::cors_layer(&state.cors_origins).unwrap_or_else(|e| {
+        tracing::error!(error = %e, "CORS disabled");
+        None
+    });
     let api = Router::new()
         .route("/v1/plan", post(plan_api::handle))
         .route("/v1/chat/completions", post(chat_api::handle))
@@ -197,11 +217,26 @@ pub fn router(state: AppState) -> Router {
         .fallback(meta_api::not_found)
         .method_not_allowed_fallback(meta_api::method_not_allowed)
         .with_state(state);
-    api.layer(axum::middleware::from_fn_with_state(
-        limits,
-        conn::body_deadline,
-    ))
-    .layer(axum::middleware::from_fn_with_state(metrics, metrics::track))
+    let routes = api
+        .layer(axum::middleware::from_fn_with_state(
+            limits,
+            conn::body_deadline,
+        ))
+        // Before the body is read; inside the metrics so that refusals are counted.
+        .layer(axum::middleware::from_fn_with_state(
+            api_key,
+            auth::require_key,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            metrics,
+            metrics::track,
+        ));
+    // Outermost: a browser's preflight carries no credentials and is answered here.
+    let routes = match cors {
+        Some(cors) => routes.layer(cors),
+        None => routes,
+    };
+    routes
     .layer(DefaultBodyLimit::max(body_limit))
         .layer(
             ServiceBuilder::new()

@@ -152,7 +152,13 @@ fn stream_flag(query: Option<&str>) -> Result<bool, ApiError> {
 
 async fn read_json(request: Request, app: &AppState) -> Result<RawPlan, ApiError> {
     let body = read_body(request, app).await?;
-    let json: PlanJson = serde_json::from_slice(&body)
+    parse_plan_json(&body)
+}
+
+/// A JSON plan body → its raw parts (base64 decoded, nothing else checked yet: [`check_plan`] next).
+/// Public for the fuzz target `plan_request`.
+pub fn parse_plan_json(body: &[u8]) -> Result<RawPlan, ApiError> {
+    let json: PlanJson = serde_json::from_slice(body)
         .map_err(|e| ApiError::invalid(format!("invalid JSON body: {e}")))?;
     let media = |field: String, value: String, kind: MediaKind| -> Result<RawMedia, ApiError> {
         Ok(RawMedia {

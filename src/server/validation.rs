@@ -161,6 +161,7 @@ pub struct RawPlan {
 
 /// Checks a plan request; decodes its audio. CPU work: call it off the async threads.
 pub fn check_plan(raw: RawPlan, limits: &Limits) -> Result<(PlanRequest, Instant), ApiError> {
+    check_plan_parts(&raw)?;
     let checked = check_options(&raw.options, limits)?;
     if raw.image.is_some() && !raw.frames.is_empty() {
         return Err(ApiError::invalid(
@@ -207,6 +208,34 @@ pub fn check_plan(raw: RawPlan, limits: &Limits) -> Result<(PlanRequest, Instant
         options: checked.options,
     };
     Ok((request, checked.deadline))
+}
+
+/// What a plan is made from, before anything is decoded: a command, and a camera for a spoken one.
+///
+/// The command is the `audio` part (speech) or a text `prompt`. A spoken command needs the camera
+/// (`image` or `frame` parts). The one documented exception is the text-only mode: a `prompt`
+/// without audio may come without a camera (the model then plans from the words alone; tests and
+/// ablations use it). Without these a request would be "planned" from the system prompt alone.
+fn check_plan_parts(raw: &RawPlan) -> Result<(), ApiError> {
+    let has_prompt = raw.prompt.as_deref().is_some_and(|p| !p.trim().is_empty());
+    let has_camera = raw.image.is_some() || !raw.frames.is_empty();
+    if raw.audio.is_none() && !has_prompt {
+        let empty = if raw.prompt.is_some() {
+            " (the prompt is empty)"
+        } else {
+            ""
+        };
+        return Err(ApiError::unprocessable(format!(
+            "a plan needs a command: an `audio` part (the spoken command) or a text `prompt`{empty}"
+        )));
+    }
+    if raw.audio.is_some() && !has_camera {
+        return Err(ApiError::unprocessable(
+            "a spoken command needs the camera: an `image` or `frame` parts (only a text `prompt` \
+             without audio may plan without a camera)",
+        ));
+    }
+    Ok(())
 }
 
 /// The text of one request, all parts together, against `max_text_bytes`.
@@ -367,6 +396,7 @@ mod tests {
         };
         let two = RawPlan {
             frames: vec![frame.clone(), frame.clone()],
+            prompt: Some("go".into()),
             ..Default::default()
         };
         assert_eq!(
@@ -376,6 +406,7 @@ mod tests {
         let both = RawPlan {
             image: Some(frame.clone()),
             frames: vec![frame],
+            prompt: Some("go".into()),
             ..Default::default()
         };
         assert_eq!(
@@ -396,5 +427,69 @@ mod tests {
         };
         let (req, _) = check_plan(text, &limits).expect("a text-only plan is valid");
         assert_eq!(req.prompt.as_deref(), Some("go"));
+    }
+
+    #[test]
+    fn a_plan_needs_a_command_and_a_speech_command_a_camera() {
+        let limits = Limits::default();
+        let media = |origin: &str| RawMedia {
+            origin: origin.into(),
+            bytes: vec![1, 2, 3],
+        };
+        let refused = |raw: RawPlan| check_plan(raw, &limits).err();
+        // Nothing at all, options only, a system prompt only, an image only, a blank prompt.
+        for (name, raw) in [
+            ("empty", RawPlan::default()),
+            (
+                "options only",
+                RawPlan {
+                    options: OptionsJson {
+                        max_new_tokens: Some(4),
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                },
+            ),
+            (
+                "system only",
+                RawPlan {
+                    system: Some("be brief".into()),
+                    ..Default::default()
+                },
+            ),
+            (
+                "image only",
+                RawPlan {
+                    image: Some(media("image")),
+                    ..Default::default()
+                },
+            ),
+            (
+                "blank prompt",
+                RawPlan {
+                    prompt: Some("  ".into()),
+                    ..Default::default()
+                },
+            ),
+        ] {
+            let e = refused(raw);
+            assert!(
+                e.as_ref()
+                    .is_some_and(|e| e.kind == ErrorKind::Unprocessable
+                        && e.message.contains("needs a command")),
+                "{name}: {e:?}"
+            );
+        }
+        let speech_only = RawPlan {
+            audio: Some(media("audio")),
+            ..Default::default()
+        };
+        let e = refused(speech_only);
+        assert!(
+            e.as_ref()
+                .is_some_and(|e| e.kind == ErrorKind::Unprocessable
+                    && e.message.contains("needs the camera")),
+            "{e:?}"
+        );
     }
 }

@@ -250,7 +250,7 @@ impl Connection {
         // size cap (tungstenite's "Space limit exceeded: Message too long").
         let text = e.to_string();
         tracing::info!(error = %text, "transport error");
-        let (code, close_code) = if text.contains("too long") || text.contains("limit") {
+        let (code, close_code) = if is_capacity_error(&e) {
             (ErrorCode::MessageTooLarge, close::TOO_BIG)
         } else {
             (ErrorCode::InvalidMessage, close::POLICY)
@@ -524,4 +524,17 @@ async fn sleep_until(at: Option<Instant>) {
         Some(at) => tokio::time::sleep_until(at.into()).await,
         None => std::future::pending().await,
     }
+}
+
+/// Whether a transport error is tungstenite's size cap (a message or frame over
+/// `max_message_size`), found by its type in the error's source chain, not by its text.
+fn is_capacity_error(e: &axum::Error) -> bool {
+    let mut source: Option<&(dyn std::error::Error + 'static)> = std::error::Error::source(e);
+    while let Some(s) = source {
+        if let Some(tungstenite::Error::Capacity(_)) = s.downcast_ref::<tungstenite::Error>() {
+            return true;
+        }
+        source = s.source();
+    }
+    false
 }

@@ -181,8 +181,11 @@ impl ErrorCode {
 impl From<ErrorKind> for ErrorCode {
     fn from(kind: ErrorKind) -> Self {
         match kind {
-            // No WebSocket message has a body deadline; mapped for completeness.
-            ErrorKind::InvalidRequest | ErrorKind::RequestTimeout => ErrorCode::InvalidRequest,
+            // No WebSocket message has a body deadline, and a missing API key refuses the upgrade
+            // itself (HTTP 401): mapped for completeness.
+            ErrorKind::InvalidRequest | ErrorKind::RequestTimeout | ErrorKind::Unauthorized => {
+                ErrorCode::InvalidRequest
+            }
             ErrorKind::PayloadTooLarge => ErrorCode::PayloadTooLarge,
             ErrorKind::UnsupportedMediaType => ErrorCode::UnsupportedMediaType,
             ErrorKind::Unprocessable => ErrorCode::Unprocessable,

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use crate::engine::{Engine, EngineError, Event, JobHandle, Submission, Task};
 use crate::pipeline::session::{DrivingSession, SessionJob, SessionStep, StepReport};
+use crate::pipeline::PipelineError;
 
 /// How long a step refused by a full queue waits before it is offered again.
 const RETRY_AFTER_FULL: Duration = Duration::from_millis(50);
@@ -172,8 +173,24 @@ impl Steps {
                     let step = self.take_in_flight();
                     return StepEvent::Done { step, result };
                 }
-                // A session step always ends in `StepDone`; anything else means the worker is gone.
-                Some(Event::Done(_)) | None => {
+                // The engine ends a step it never ran (its deadline passed, it was cancelled) with a
+                // plain `Done`: pass that error on, typed, so the client sees `deadline_exceeded`
+                // and not a missing worker.
+                Some(Event::Done(result)) => {
+                    let step = self.take_in_flight();
+                    let error = match *result {
+                        Err(e) => e,
+                        Ok(_) => EngineError::Backend(Box::new(PipelineError::ServerFault(
+                            "a session step ended with a request's completion".into(),
+                        ))),
+                    };
+                    return StepEvent::Done {
+                        step,
+                        result: Err(error),
+                    };
+                }
+                // The channel closed without an end: the worker is gone.
+                None => {
                     let step = self.take_in_flight();
                     return StepEvent::Done {
                         step,

@@ -1,0 +1,385 @@
+//! Issue 13 over real sockets: plan requests need a command (and a camera for speech), server faults
+//! are 500 and counted as such, the WebSocket deadline reaches clients as `deadline_exceeded`, the
+//! optional API key and CORS, an overload at concurrency 64 against a queue of 16, and a shutdown
+//! that closes WebSocket sessions with 1001.
+
+mod server_support;
+mod ws_support;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use echovla::engine::EngineConfig;
+use echovla::server::ws::close;
+use echovla::server::{ApiKey, ServerConfig};
+use reqwest::multipart::Form;
+use serde_json::{json, Value};
+use server_support::{checked_json, metric, wait_metric, wav_bytes, Scripted, Spec, TestServer};
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use ws_support::{fixture, Client, Ended, WsSpec, IMAGE, SHORT};
+
+fn scripted(tokens: usize, delay: Duration) -> impl FnOnce() -> Result<Scripted, String> {
+    move || Ok(Scripted { tokens, delay })
+}
+
+fn message(body: &Value) -> &str {
+    body["error"]["message"].as_str().unwrap_or_default()
+}
+
+#[tokio::test]
+async fn a_plan_needs_a_command_and_speech_needs_a_camera() {
+    use base64::Engine as _;
+    let b64 = |b: &[u8]| base64::engine::general_purpose::STANDARD.encode(b);
+    let spec = Spec::load();
+    let server = TestServer::start(ServerConfig::default(), scripted(2, Duration::ZERO)).await;
+    server.wait_ready().await;
+    let client = reqwest::Client::new();
+    let post_json = |body: Value| client.post(server.url("/v1/plan")).json(&body).send();
+    // `{}` used to be planned from the system prompt alone (200).
+    for body in [
+        json!({}),
+        json!({"options": {"max_new_tokens": 2}}),
+        json!({"system": "be brief"}),
+    ] {
+        let r = post_json(body.clone()).await.expect("POST");
+        let (status, err) = checked_json(&spec, "/v1/plan", "post", r).await;
+        assert_eq!(status, 422, "{body}: {err}");
+        assert!(message(&err).contains("needs a command"), "{body}: {err}");
+    }
+    let form = Form::new().text("options", r#"{"max_new_tokens": 2}"#);
+    let r = client
+        .post(server.url("/v1/plan"))
+        .multipart(form)
+        .send()
+        .await
+        .expect("POST");
+    let (status, err) = checked_json(&spec, "/v1/plan", "post", r).await;
+    assert_eq!(status, 422, "{err}");
+    assert!(message(&err).contains("needs a command"), "{err}");
+    // Speech without a camera.
+    let wav = wav_bytes(0.5, 16_000);
+    let r = post_json(json!({"audio": b64(&wav)})).await.expect("POST");
+    let (status, err) = checked_json(&spec, "/v1/plan", "post", r).await;
+    assert_eq!(status, 422, "{err}");
+    assert!(message(&err).contains("needs the camera"), "{err}");
+    // The documented text-only mode: a prompt and no audio.
+    let r = post_json(json!({"prompt": "go", "options": {"max_new_tokens": 2}}))
+        .await
+        .expect("POST");
+    let (status, ok) = checked_json(&spec, "/v1/plan", "post", r).await;
+    assert_eq!(status, 200, "{ok}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_fault_is_500_and_counted_as_a_server_error() {
+    // The scripted backend has no streaming sessions: a session step sent to it is the server's
+    // fault (it used to be reported as the client's `unprocessable`).
+    let server = TestServer::start(ServerConfig::default(), scripted(2, Duration::ZERO)).await;
+    server.wait_ready().await;
+    let (mut c, _) = Client::open(&server.base, Arc::new(WsSpec::load())).await;
+    c.frame(fixture(IMAGE), 0.0).await;
+    let e = c.until("error").await;
+    assert_eq!(e["code"], "internal_error", "{e}");
+    c.close().await;
+    let text = server.metrics().await;
+    assert!(
+        metric(&text, r#"echovla_jobs_total{outcome="server_error"}"#) >= 1.0,
+        "{text}"
+    );
+    assert_eq!(
+        metric(&text, r#"echovla_jobs_total{outcome="client_error"}"#),
+        0.0,
+        "{text}"
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_websocket_command_past_its_deadline_is_deadline_exceeded() {
+    let server = TestServer::tiny(ServerConfig::default()).await;
+    let spec = Arc::new(WsSpec::load());
+    let (mut c, _) = Client::open(&server.base, spec).await;
+    c.frame(fixture(IMAGE), 0.0).await;
+    c.command(
+        "late",
+        json!({"audio_format": "wav", "options": {"timeout_s": 0.001, "max_new_tokens": 4}}),
+        &fixture(SHORT),
+        4096,
+        Duration::ZERO,
+    )
+    .await;
+    let (_, end) = c.result_of("late").await;
+    assert_eq!(
+        (end["type"].as_str(), end["code"].as_str()),
+        (Some("error"), Some("deadline_exceeded")),
+        "{end}"
+    );
+    c.close().await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_api_key_guards_every_route_but_health() {
+    let config = ServerConfig {
+        api_key: ApiKey::new(Some("s3cret")),
+        cors_origins: vec!["https://dash.example.com".into()],
+        ..ServerConfig::default()
+    };
+    let server = TestServer::start(config, scripted(2, Duration::ZERO)).await;
+    let client = reqwest::Client::new();
+    let health = client.get(server.url("/health")).send().await.expect("GET");
+    assert_eq!(health.status(), 200);
+    let plan = json!({"prompt": "go", "options": {"max_new_tokens": 2}});
+    for (method, path) in [
+        ("GET", "/ready"),
+        ("GET", "/metrics"),
+        ("GET", "/v1/models"),
+        ("POST", "/v1/plan"),
+        ("POST", "/v1/chat/completions"),
+        ("GET", "/no/such/route"),
+    ] {
+        for auth in [
+            None,
+            Some("Bearer wrong"),
+            Some("Basic s3cret"),
+            Some("Bearer s3cre"),
+        ] {
+            let mut req = match method {
+                "GET" => client.get(server.url(path)),
+                _ => client.post(server.url(path)).json(&plan),
+            };
+            if let Some(a) = auth {
+                req = req.header("authorization", a);
+            }
+            let r = req.send().await.expect("request");
+            assert_eq!(r.status(), 401, "{method} {path} with {auth:?}");
+            assert_eq!(r.headers()["www-authenticate"], "Bearer");
+            let body: Value = r.json().await.expect("a JSON body");
+            assert_eq!(body["error"]["code"], "unauthorized", "{body}");
+        }
+    }
+    wait_ready_with(&server, "Bearer s3cret").await;
+    let r = client
+        .post(server.url("/v1/plan"))
+        .header("authorization", "Bearer s3cret")
+        .json(&plan)
+        .send()
+        .await
+        .expect("POST");
+    assert_eq!(r.status(), 200);
+    // The WebSocket upgrade too.
+    let url = format!("{}/v1/stream", server.base.replacen("http://", "ws://", 1));
+    match tokio_tungstenite::connect_async(&url).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status().as_u16(), 401)
+        }
+        other => panic!(
+            "an upgrade without the key must be refused: {:?}",
+            other.map(|r| r.1)
+        ),
+    }
+    let mut request = url.as_str().into_client_request().expect("a ws request");
+    request.headers_mut().insert(
+        "authorization",
+        "Bearer s3cret".parse().expect("a header value"),
+    );
+    let (socket, response) = tokio_tungstenite::connect_async(request)
+        .await
+        .expect("the upgrade with the key");
+    assert_eq!(response.status().as_u16(), 101);
+    drop(socket);
+    // A browser's preflight carries no credentials: answered by CORS for the configured origin.
+    let r = client
+        .request(reqwest::Method::OPTIONS, server.url("/v1/plan"))
+        .header("origin", "https://dash.example.com")
+        .header("access-control-request-method", "POST")
+        .header(
+            "access-control-request-headers",
+            "authorization, content-type",
+        )
+        .send()
+        .await
+        .expect("OPTIONS");
+    assert!(r.status().is_success(), "{}", r.status());
+    assert_eq!(
+        r.headers()["access-control-allow-origin"],
+        "https://dash.example.com"
+    );
+    let r = client
+        .request(reqwest::Method::OPTIONS, server.url("/v1/plan"))
+        .header("origin", "https://evil.example.com")
+        .header("access-control-request-method", "POST")
+        .send()
+        .await
+        .expect("OPTIONS");
+    assert!(!r.headers().contains_key("access-control-allow-origin"));
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn cors_is_off_and_no_key_is_needed_by_default() {
+    let server = TestServer::start(ServerConfig::default(), scripted(2, Duration::ZERO)).await;
+    server.wait_ready().await;
+    let r = reqwest::Client::new()
+        .get(server.url("/v1/models"))
+        .header("origin", "https://dash.example.com")
+        .send()
+        .await
+        .expect("GET");
+    assert_eq!(r.status(), 200);
+    assert!(!r.headers().contains_key("access-control-allow-origin"));
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_overload_is_answered_200_or_429_503_with_retry_after() {
+    const REQUESTS: usize = 100;
+    const CONCURRENCY: usize = 64;
+    let config = ServerConfig {
+        engine: EngineConfig {
+            queue_capacity: 16,
+            ..EngineConfig::default()
+        },
+        ..ServerConfig::default()
+    };
+    // 20 tokens at 2 ms: ~40 ms a request, so 64 at once overflow a queue of 16.
+    let server = TestServer::start(config, scripted(20, Duration::from_millis(2))).await;
+    server.wait_ready().await;
+    let client = reqwest::Client::builder()
+        .timeout(Duration::from_secs(60))
+        .build()
+        .expect("client");
+    let gate = Arc::new(tokio::sync::Semaphore::new(CONCURRENCY));
+    let started = Instant::now();
+    let mut tasks = Vec::new();
+    for i in 0..REQUESTS {
+        let (client, gate, url) = (client.clone(), gate.clone(), server.url("/v1/plan"));
+        tasks.push(tokio::spawn(async move {
+            let _permit = gate
+                .acquire_owned()
+                .await
+                .expect("the semaphore stays open");
+            let stream = i % 2 == 0;
+            let url = if stream {
+                format!("{url}?stream=true")
+            } else {
+                url
+            };
+            let r = client
+                .post(url)
+                .json(&json!({"prompt": "go", "options": {"max_new_tokens": 20}}))
+                .send()
+                .await
+                .map_err(|e| format!("request {i}: {e}"))?;
+            let status = r.status().as_u16();
+            let retry_after = r.headers().get("retry-after").cloned();
+            let body = r
+                .text()
+                .await
+                .map_err(|e| format!("request {i} body: {e}"))?;
+            Ok::<_, String>((status, retry_after, stream, body))
+        }));
+    }
+    let (mut ok, mut refused) = (0, 0);
+    for t in tasks {
+        let (status, retry_after, stream, body) = t
+            .await
+            .expect("the task did not panic")
+            .unwrap_or_else(|e| panic!("no request hangs or fails at the transport: {e}"));
+        match status {
+            200 => {
+                ok += 1;
+                // A streamed 200 must end in its plan, not an error event.
+                if stream {
+                    assert!(body.contains("event: plan"), "{body}");
+                }
+            }
+            429 | 503 => {
+                refused += 1;
+                let s: u64 = retry_after
+                    .and_then(|v| v.to_str().ok()?.parse().ok())
+                    .unwrap_or(0);
+                assert!(s >= 1, "{status} without a Retry-After: {body}");
+            }
+            other => panic!("status {other}: {body}"),
+        }
+    }
+    eprintln!(
+        "overload: {ok} × 200, {refused} × 429/503 in {:?}",
+        started.elapsed()
+    );
+    assert_eq!(ok + refused, REQUESTS);
+    assert!(
+        ok >= 17,
+        "the running request and a full queue are served: {ok}"
+    );
+    assert!(refused >= 1, "64 at once overflow a queue of 16");
+    // Nothing is left behind.
+    let text = server.metrics().await;
+    assert_eq!(metric(&text, "echovla_queue_depth"), 0.0, "{text}");
+    assert_eq!(
+        wait_metric_at_most(&server, "echovla_in_flight", 0.0).await,
+        0.0
+    );
+    server.stop().await;
+}
+
+async fn wait_metric_at_most(server: &TestServer, series: &str, at_most: f64) -> f64 {
+    let until = Instant::now() + Duration::from_secs(10);
+    loop {
+        let v = metric(&server.metrics().await, series);
+        if v <= at_most || Instant::now() > until {
+            return v;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_drains_http_and_closes_websockets_going_away() {
+    let config = ServerConfig {
+        drain_timeout: Duration::from_secs(20),
+        ..ServerConfig::default()
+    };
+    let mut server = TestServer::tiny(config).await;
+    let (mut ws, _) = Client::open(&server.base, Arc::new(WsSpec::load())).await;
+    // Three requests in flight (one running, two queued) when the signal comes.
+    let client = reqwest::Client::new();
+    let in_flight: Vec<_> = (0..3)
+        .map(|_| {
+            let r = client
+                .post(server.url("/v1/plan"))
+                .json(&json!({"prompt": "go", "options": {"max_new_tokens": 50}}))
+                .send();
+            tokio::spawn(r)
+        })
+        .collect();
+    wait_metric(&server, "echovla_in_flight", 1.0).await;
+    server.signal_stop();
+    for r in in_flight {
+        let r = r.await.expect("no panic").expect("answered, not dropped");
+        assert_eq!(r.status(), 200, "drained, not cancelled");
+    }
+    let (_, end) = ws.until_end().await;
+    assert_eq!(end, Ended::Closed(Some(close::GOING_AWAY)));
+    server.stop().await;
+}
+
+/// `/ready` with credentials.
+async fn wait_ready_with(server: &TestServer, authorization: &str) {
+    let client = reqwest::Client::new();
+    let until = Instant::now() + Duration::from_secs(60);
+    while Instant::now() < until {
+        let r = client
+            .get(server.url("/ready"))
+            .header("authorization", authorization)
+            .send()
+            .await;
+        if r.is_ok_and(|r| r.status() == 200) {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("the server did not become ready");
+}
