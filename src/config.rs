@@ -196,9 +196,15 @@ impl ThinkerConfig {
                 t.rope.mrope_section
             ));
         }
+        // One parser for every tower's activation, so that a name no tower can run is refused here,
+        // at load, with its field.
         for (field, name) in [
             ("text_config.hidden_act", &t.hidden_act),
             ("vision_config.hidden_act", &self.vision_config.hidden_act),
+            (
+                "audio_config.activation_function",
+                &self.audio_config.activation_function,
+            ),
         ] {
             parse_activation(name).map_err(|e| format!("{field}: {e}"))?;
         }
@@ -747,6 +753,26 @@ mod tests {
         let msg = err.to_string();
         assert!(
             msg.contains("text_config.hidden_act") && msg.contains("quick_gelu"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn the_audio_activation_is_checked_with_the_others() {
+        // `swiglu` is a candle activation (so the audio tower's own parser took it) but no
+        // transformers audio tower's: refused by the config check, naming the field.
+        let json = full(
+            r#"{"hidden_size":64,"num_attention_heads":4,"rope_parameters":{"mrope_section":[2,3,3]}}"#,
+        )
+        .replace(
+            r#""encoder_attention_heads":4"#,
+            r#""encoder_attention_heads":4,"activation_function":"swiglu""#,
+        );
+        let msg = ModelConfig::from_json_str(&json, "cfg.json")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("audio_config.activation_function") && msg.contains("swiglu"),
             "{msg}"
         );
     }

@@ -223,6 +223,26 @@ mod tests {
     }
 
     #[test]
+    fn server_faults_are_500_and_not_the_clients() {
+        let parser = crate::plan::PlanParser::new(crate::plan::Frame::default(), f64::NAN)
+            .err()
+            .map(PipelineError::from);
+        for fault in [
+            Some(PipelineError::ServerFault("grammar".into())),
+            parser,
+        ] {
+            let e = EngineError::from(fault.expect("a NaN spacing is refused"));
+            // The worker's metrics label comes from this.
+            assert!(!e.is_client_error(), "{e}");
+            let api = ApiError::from(e);
+            assert_eq!(api.status(), StatusCode::INTERNAL_SERVER_ERROR, "{api}");
+            assert_eq!(api.kind.code(), "internal_error");
+        }
+        let unauthorized = ApiError::new(ErrorKind::Unauthorized, "key").into_response();
+        assert_eq!(unauthorized.status(), StatusCode::UNAUTHORIZED);
+    }
+
+    #[test]
     fn the_response_carries_retry_after_and_the_json_shape() {
         let mut e = ApiError::new(ErrorKind::QueueFull, "full");
         e.retry_after_s = Some(3);
