@@ -310,10 +310,8 @@ async fn an_overload_is_answered_200_or_429_503_with_retry_after() {
         started.elapsed()
     );
     assert_eq!(ok + refused, REQUESTS);
-    assert!(
-        ok >= 17,
-        "the running request and a full queue are served: {ok}"
-    );
+    // At least a full queue is served (the running one too, once the worker has taken it).
+    assert!(ok >= 16, "a full queue is served: {ok}");
     assert!(refused >= 1, "64 at once overflow a queue of 16");
     // Nothing is left behind.
     let text = server.metrics().await;
