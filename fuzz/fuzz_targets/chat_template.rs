@@ -17,6 +17,10 @@ fuzz_target!(|data: &[u8]| {
     let Ok(messages) = parse(text, Path::new("/nonexistent-base")) else {
         return;
     };
+    // As the Jinja template: no messages, no system turn (only the generation prompt).
+    if messages.is_empty() {
+        return;
+    }
     let names = SpecialTokenNames::default();
     let rendered = render(&messages, &names, true);
     // The conversation opens with a system turn and ends with the open assistant turn.

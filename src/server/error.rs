@@ -227,10 +227,7 @@ mod tests {
         let parser = crate::plan::PlanParser::new(crate::plan::Frame::default(), f64::NAN)
             .err()
             .map(PipelineError::from);
-        for fault in [
-            Some(PipelineError::ServerFault("grammar".into())),
-            parser,
-        ] {
+        for fault in [Some(PipelineError::ServerFault("grammar".into())), parser] {
             let e = EngineError::from(fault.expect("a NaN spacing is refused"));
             // The worker's metrics label comes from this.
             assert!(!e.is_client_error(), "{e}");
