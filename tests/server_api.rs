@@ -363,10 +363,11 @@ async fn camera_and_voice_on_the_tiny_model() {
         "{body}"
     );
 
-    // Frames as a video.
+    // Frames as a video (with a command: frames alone are not a plan request).
     let form = Form::new()
         .part("frame", Part::bytes(jpeg.clone()))
         .part("frame", Part::bytes(jpeg.clone()))
+        .text("prompt", "go")
         .text("options", r#"{"max_new_tokens": 2, "fps": 2.0}"#);
     let r = client()
         .post(server.url("/v1/plan"))

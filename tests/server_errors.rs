@@ -57,10 +57,21 @@ fn case(
     }
 }
 
+/// A plan request that is whole but for `part`: a text command, and a camera next to audio, so that
+/// each case is refused for its part and not for what is missing.
 fn form_with(part: &'static str, bytes: Vec<u8>) -> Form {
-    Form::new()
+    let form = Form::new()
         .part(part, Part::bytes(bytes).file_name("x"))
-        .text("options", r#"{"max_new_tokens": 4}"#)
+        .text("prompt", "go")
+        .text("options", r#"{"max_new_tokens": 4}"#);
+    if part == "audio" {
+        form.part(
+            "image",
+            Part::bytes(jpeg_bytes(32, 32)).file_name("cam.jpg"),
+        )
+    } else {
+        form
+    }
 }
 
 fn chat_with(content: Value) -> Value {
@@ -178,6 +189,7 @@ fn battery() -> Vec<Case> {
             "/v1/plan",
             Multipart(
                 Form::new()
+                    .text("prompt", "go")
                     .part("frame", Part::bytes(jpeg.clone()))
                     .part("frame", Part::bytes(jpeg.clone()))
                     .part("frame", Part::bytes(jpeg.clone())),
