@@ -24,8 +24,7 @@ pub struct PipelineBackend {
 
 impl PipelineBackend {
     pub fn new(pipeline: Pipeline) -> Result<Self, PipelineError> {
-        let parser = PlanParser::new(pipeline.plan_frame, WAYPOINT_SPACING_S)
-            .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
+        let parser = PlanParser::new(pipeline.plan_frame, WAYPOINT_SPACING_S)?;
         Ok(Self {
             pipeline,
             parser,
@@ -72,7 +71,7 @@ impl Backend for PipelineBackend {
                 self.pipeline.check_plan(&mut plan, ego.as_ref())?;
                 Ok(Completion { generation, plan })
             }
-            Task::Session(job) => Err(PipelineError::InvalidRequest(format!(
+            Task::Session(job) => Err(PipelineError::ServerFault(format!(
                 "session step {} sent as a request",
                 job.step.name()
             ))),

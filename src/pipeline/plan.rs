@@ -78,8 +78,7 @@ impl Pipeline {
         audio: Option<(&AudioClip, &str)>,
         inputs: &PlanInputs,
     ) -> Result<PlanOutput, PipelineError> {
-        let parser = PlanParser::new(self.plan_frame, WAYPOINT_SPACING_S)
-            .map_err(|e| PipelineError::InvalidRequest(e.to_string()))?;
+        let parser = PlanParser::new(self.plan_frame, WAYPOINT_SPACING_S)?;
         let mut plan = parser.parse(&generation.text);
         plan.ego = inputs.ego.clone();
         plan.timing = Some(PlanTiming::new(

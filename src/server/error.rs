@@ -14,6 +14,8 @@ use crate::pipeline::PipelineError;
 pub enum ErrorKind {
     /// Malformed request: syntax, encoding, unknown or missing fields.
     InvalidRequest,
+    /// An API key is configured and the request did not carry it.
+    Unauthorized,
     /// The request body did not arrive in time.
     RequestTimeout,
     /// The body, an audio clip, an image or a frame count is over its limit.
@@ -41,6 +43,7 @@ impl ErrorKind {
     pub fn status(self) -> StatusCode {
         match self {
             ErrorKind::InvalidRequest => StatusCode::BAD_REQUEST,
+            ErrorKind::Unauthorized => StatusCode::UNAUTHORIZED,
             ErrorKind::RequestTimeout => StatusCode::REQUEST_TIMEOUT,
             ErrorKind::PayloadTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
             ErrorKind::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -61,6 +64,7 @@ impl ErrorKind {
     pub fn code(self) -> &'static str {
         match self {
             ErrorKind::InvalidRequest => "invalid_request",
+            ErrorKind::Unauthorized => "unauthorized",
             ErrorKind::RequestTimeout => "request_timeout",
             ErrorKind::PayloadTooLarge => "payload_too_large",
             ErrorKind::UnsupportedMediaType => "unsupported_media_type",
@@ -238,6 +242,23 @@ mod tests {
             ApiError::from(EngineError::Panicked("boom".into())).status(),
             StatusCode::INTERNAL_SERVER_ERROR
         );
+    }
+
+    #[test]
+    fn server_faults_are_500_and_not_the_clients() {
+        let parser = crate::plan::PlanParser::new(crate::plan::Frame::default(), f64::NAN)
+            .err()
+            .map(PipelineError::from);
+        for fault in [Some(PipelineError::ServerFault("grammar".into())), parser] {
+            let e = EngineError::from(fault.expect("a NaN spacing is refused"));
+            // The worker's metrics label comes from this.
+            assert!(!e.is_client_error(), "{e}");
+            let api = ApiError::from(e);
+            assert_eq!(api.status(), StatusCode::INTERNAL_SERVER_ERROR, "{api}");
+            assert_eq!(api.kind.code(), "internal_error");
+        }
+        let unauthorized = ApiError::new(ErrorKind::Unauthorized, "key").into_response();
+        assert_eq!(unauthorized.status(), StatusCode::UNAUTHORIZED);
     }
 
     #[test]
