@@ -9,8 +9,6 @@ pub enum PipelineError {
     #[error(transparent)]
     Load(#[from] WeightsError),
     /// Kept for `Pipeline::load` until it moves to [`PipelineError::Model`] (which keeps the source).
-    #[error("loading weights: {0}")]
-    Weights(String),
     /// Building the model from its weights (a missing tensor, a shape).
     #[error("loading weights: {0}")]
     Model(#[from] crate::model::thinker::ThinkerError),

@@ -110,8 +110,8 @@ impl Pipeline {
     /// Loads a checkpoint directory (or a cached HF repo id).
     pub fn load(model: &str, device: &Device, opts: &LoadOptions) -> Result<Self, PipelineError> {
         let ckpt = Checkpoint::open(model, device, opts)?;
-        let thinker = Thinker::new(&ckpt.config.thinker, ckpt.var_builder())
-            .map_err(|e| PipelineError::Weights(e.to_string()))?;
+        // The source (tensor name, shape) stays attached to the error.
+        let thinker = Thinker::new(&ckpt.config.thinker, ckpt.var_builder())?;
         ckpt.finish_loading()?;
         let tokenizer = Tokenizer::from_model_dir(&ckpt.dir, Some(&ckpt.config.thinker))?;
         let eos_token_ids = eos_ids(&ckpt.dir, &ckpt.config.thinker, &tokenizer)?;
@@ -278,8 +278,9 @@ impl Pipeline {
             CompiledGrammar::new(&canonical_cot_regex(6), &self.tokenizer, eos)
                 .map_err(|e| e.to_string())
         });
+        // A grammar that does not compile over this tokenizer is the server's fault, not the request's.
         compiled.as_ref().map_err(|e| {
-            PipelineError::InvalidRequest(format!("constrained decoding unavailable: {e}"))
+            PipelineError::ServerFault(format!("constrained decoding unavailable: {e}"))
         })
     }
 }
