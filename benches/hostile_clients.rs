@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use echovla::server::{Server, ServerConfig};
+use echovla::server::ServerConfig;
 use serde_json::{json, Value};
 use tokio::io::AsyncWriteExt;
 use tokio::net::TcpStream;
@@ -79,25 +79,11 @@ fn main() {
         .build()
         .expect("runtime");
     runtime.block_on(async move {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let addr = listener.local_addr().expect("address").to_string();
-        let base = format!("http://{addr}");
         let config = ServerConfig::default();
         let header_timeout = config.limits.header_timeout;
-        let server = Server::new(config, mid::load_mid);
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let serving = tokio::spawn(server.serve(listener, async move {
-            let _ = stop_rx.await;
-        }));
-        while reqwest::get(format!("{base}/ready"))
-            .await
-            .map(|r| r.status() != 200)
-            .unwrap_or(true)
-        {
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
+        let server = mid::MidServer::start(config).await;
+        let base = server.base.clone();
+        let addr = base.trim_start_matches("http://").to_string();
         let baseline = rss_bytes();
         println!("mid-size model ready; RSS {:.2} GB", baseline as f64 / 1e9);
 
@@ -206,7 +192,6 @@ fn main() {
             peak_rss.load(Ordering::Relaxed) as f64 / 1e9,
             rss_bytes() as f64 / 1e9
         );
-        let _ = stop_tx.send(());
-        let _ = serving.await;
+        server.stop().await;
     });
 }

@@ -11,14 +11,14 @@ use std::time::{Duration, Instant};
 
 use echovla::pipeline::session::ClampPolicy;
 use echovla::server::ws::WsLimits;
-use echovla::server::{Server, ServerConfig};
+use echovla::server::ServerConfig;
 use futures::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 use tokio_tungstenite::tungstenite::Message;
 
 #[path = "support/mid.rs"]
 mod mid;
-use mid::{load_mid, root};
+use mid::{root, MidServer};
 
 /// A 448×252 camera frame (16:9; 144 image tokens).
 fn camera_jpeg() -> Vec<u8> {
@@ -170,34 +170,15 @@ fn range(v: &[f64]) -> String {
     format!("[{lo:.0}, {hi:.0}]")
 }
 
-async fn serve(policy: ClampPolicy) -> (String, tokio::sync::oneshot::Sender<()>) {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .expect("bind");
-    let base = format!("http://{}", listener.local_addr().expect("address"));
-    let config = ServerConfig {
+async fn serve(policy: ClampPolicy) -> MidServer {
+    MidServer::start(ServerConfig {
         ws: WsLimits {
             clamp_policy: policy,
             ..WsLimits::default()
         },
         ..ServerConfig::default()
-    };
-    let server = Server::new(config, load_mid);
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(server.serve(listener, async move {
-        let _ = rx.await;
-    }));
-    let t = Instant::now();
-    loop {
-        if let Ok(r) = reqwest::get(format!("{base}/ready")).await {
-            if r.status() == 200 {
-                break;
-            }
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    eprintln!("mid-size model ready in {:.1} s", t.elapsed().as_secs_f64());
-    (base, tx)
+    })
+    .await
 }
 
 fn main() {
@@ -221,7 +202,8 @@ fn main() {
             ("60 s monologue", speech("cases/audio_long/audio.wav", 60.0), 1),
         ];
         for policy in [ClampPolicy::Exact, ClampPolicy::Running] {
-            let (base, stop) = serve(policy).await;
+            let server = serve(policy).await;
+            let base = server.base.clone();
             for (name, (wav, duration_s), reps) in &clips {
                 // Warm-up: first-use allocations and the tokenizer's caches.
                 one_shot(&base, &image, wav).await;
@@ -248,8 +230,7 @@ fn main() {
                     median(live_server),
                 );
             }
-            let _ = stop.send(());
-            tokio::time::sleep(Duration::from_millis(500)).await;
+            server.stop().await;
         }
     });
 }

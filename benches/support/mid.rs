@@ -69,3 +69,44 @@ pub fn mid_pipeline() -> Result<Pipeline, String> {
     )
     .map_err(|e| e.to_string())
 }
+
+/// A server on the mid-size model, on a loopback port, ready (its `/ready` answered 200).
+pub struct MidServer {
+    pub base: String,
+    stop: tokio::sync::oneshot::Sender<()>,
+    serving: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl MidServer {
+    pub async fn start(config: echovla::server::ServerConfig) -> MidServer {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind a loopback port");
+        let base = format!("http://{}", listener.local_addr().expect("address"));
+        let server = echovla::server::Server::new(config, load_mid);
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let serving = tokio::spawn(server.serve(listener, async move {
+            let _ = stopped.await;
+        }));
+        let t = std::time::Instant::now();
+        while reqwest::get(format!("{base}/ready"))
+            .await
+            .map(|r| r.status() != 200)
+            .unwrap_or(true)
+        {
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        }
+        eprintln!("mid-size model ready in {:.1} s", t.elapsed().as_secs_f64());
+        MidServer {
+            base,
+            stop,
+            serving,
+        }
+    }
+
+    /// Stops the server and waits until it has drained.
+    pub async fn stop(self) {
+        let _ = self.stop.send(());
+        let _ = self.serving.await;
+    }
+}

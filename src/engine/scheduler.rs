@@ -9,7 +9,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Instant;
 
-use super::backend::{Backend, SequenceId, StepToken};
+use super::backend::{Backend, Batcher, SequenceId, StepToken};
 use super::error::EngineError;
 use super::task::{Event, Job, Task};
 use super::worker::{cancelled, finish, panic_message, run_job, Output};
@@ -88,9 +88,12 @@ fn start<B: Backend>(
         return None;
     }
     let _ = job.events.send(Event::Started);
-    let Some(batcher) = backend.batcher() else {
-        run_job(shared, backend, job);
-        return None;
+    let batcher = match batcher(backend) {
+        Ok(batcher) => batcher,
+        Err(e) => {
+            finish(shared, &job, Err(e), started);
+            return None;
+        }
     };
     match guarded(|| batcher.start(id, &job.task)) {
         Ok(()) => {
@@ -145,9 +148,8 @@ fn stop_cancelled<B: Backend>(shared: &Shared, backend: &mut B, set: &mut Vec<Ru
 
 /// One prefill chunk of `r`.
 fn prefill<B: Backend>(backend: &mut B, r: &mut Running) -> Result<(), EngineError> {
-    if let Some(batcher) = backend.batcher() {
-        r.prefilled = guarded(|| batcher.prefill(r.id))?;
-    }
+    let batcher = batcher(backend)?;
+    r.prefilled = guarded(|| batcher.prefill(r.id))?;
     Ok(())
 }
 
@@ -161,11 +163,8 @@ fn decode<B: Backend>(shared: &Shared, backend: &mut B, running: &mut Vec<Runnin
     if ids.is_empty() {
         return;
     }
-    let Some(batcher) = backend.batcher() else {
-        return;
-    };
     shared.metrics.decode_batch.record(ids.len() as f64);
-    let steps = match guarded(|| batcher.decode(&ids)) {
+    let steps = match batcher(backend).and_then(|batcher| guarded(|| batcher.decode(&ids))) {
         Ok(steps) => steps,
         Err(e) => {
             // The batched forward failed (or panicked): every sequence in it fails.
@@ -223,7 +222,8 @@ fn decode<B: Backend>(shared: &Shared, backend: &mut B, running: &mut Vec<Runnin
 fn step_error(e: &EngineError, message: &str) -> EngineError {
     match e {
         EngineError::Panicked(_) => EngineError::Panicked(message.to_string()),
-        _ => EngineError::from(PipelineError::InvalidRequest(format!(
+        // A step over many requests failing is the server's fault, not any one request's.
+        _ => EngineError::from(PipelineError::ServerFault(format!(
             "batched decode step failed: {message}"
         ))),
     }
@@ -231,10 +231,7 @@ fn step_error(e: &EngineError, message: &str) -> EngineError {
 
 /// A sequence that reached its end: its completion, and the streamer's last text as a token.
 fn complete<B: Backend>(shared: &Shared, backend: &mut B, r: Running, reason: FinishReason) {
-    let Some(batcher) = backend.batcher() else {
-        return;
-    };
-    let result = guarded(|| batcher.finish(r.id, reason));
+    let result = batcher(backend).and_then(|batcher| guarded(|| batcher.finish(r.id, reason)));
     let result = match result {
         Ok((completion, tail)) => {
             if !tail.is_empty() {
@@ -270,6 +267,16 @@ fn end<B: Backend>(
 fn retire(shared: &Shared, r: &Running) {
     shared.metrics.in_flight.decrement(1.0);
     shared.remove_running(&r.job.cancel);
+}
+
+/// The backend's batcher. `run` is only entered for a backend that has one, so an `Err` is a
+/// backend that stopped batching mid-run: the job gets a server fault rather than no answer.
+fn batcher<B: Backend>(backend: &mut B) -> Result<&mut dyn Batcher, EngineError> {
+    backend.batcher().ok_or_else(|| {
+        EngineError::from(PipelineError::ServerFault(
+            "the backend no longer batches".into(),
+        ))
+    })
 }
 
 /// Runs a backend call, containing a panic as that call's error.

@@ -147,7 +147,7 @@ impl Pipeline {
         mut on_text: impl FnMut(&str) -> ControlFlow<()>,
     ) -> Result<GenerateOutput, PipelineError> {
         let start = Instant::now();
-        let mut timings = Timings::default();
+        let timings = Timings::default();
         if prompt_ids.is_empty() {
             return Err(PipelineError::InvalidRequest("the prompt is empty".into()));
         }
@@ -155,37 +155,68 @@ impl Pipeline {
         let positions = Positions3::text(0, prompt_ids.len());
         self.check_context(prompt_ids.len(), opts.max_new_tokens)?;
         let embeds = self.thinker.text.embed(prompt_ids)?;
+        let prefilled = match self.prefill_prompt(
+            prompt_ids.to_vec(),
+            &embeds,
+            positions,
+            0,
+            (start, timings),
+            dump.as_deref_mut(),
+            &mut on_text,
+        )? {
+            ControlFlow::Continue(prefilled) => prefilled,
+            ControlFlow::Break(stopped) => return Ok(stopped),
+        };
+        self.decode(prefilled, opts, false, dump, &mut on_text)
+    }
+
+    /// Prefills a prompt (embeddings `[1, L, D]`) into a fresh KV cache and takes the first logits
+    /// (all positions' when dumping): the decode's starting point, or `Break` with the stopped
+    /// output when the caller cancelled during the prefill.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn prefill_prompt(
+        &self,
+        ids: Vec<u32>,
+        embeds: &Tensor,
+        positions: Positions3,
+        rope_delta: i64,
+        (start, mut timings): (Instant, Timings),
+        dump: Option<&mut Dump>,
+        on_text: &mut impl FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<ControlFlow<GenerateOutput, Prefilled>, PipelineError> {
         let mut cache = self.thinker.text.new_cache();
         let t = Instant::now();
-        let hidden = match self.thinker.prefill_interruptible(
-            &embeds,
-            &positions,
-            &mut cache,
-            &mut || on_text(POLL),
-        )? {
-            Prefill::Done(hidden) => hidden,
-            Prefill::Stopped => {
-                return Ok(GenerateOutput::stopped(prompt_ids.len(), start, timings))
-            }
-        };
-        let first_logits = if let Some(dump) = dump.as_deref_mut() {
+        let hidden =
+            match self
+                .thinker
+                .prefill_interruptible(embeds, &positions, &mut cache, &mut || on_text(POLL))?
+            {
+                Prefill::Done(hidden) => hidden,
+                Prefill::Stopped => {
+                    return Ok(ControlFlow::Break(GenerateOutput::stopped(
+                        ids.len(),
+                        start,
+                        timings,
+                    )))
+                }
+            };
+        let first_logits = if let Some(dump) = dump {
             let logits = self.thinker.text.logits(&hidden)?.squeeze(0)?;
-            record_prompt(dump, prompt_ids, &positions, 0, &logits)?;
+            record_prompt(dump, &ids, &positions, rope_delta, &logits)?;
             let l = logits.dim(0)?;
             logits.narrow(0, l - 1, 1)?.flatten_all()?.to_vec1()?
         } else {
             self.thinker.last_logits(&hidden)?
         };
         timings.prefill_ms = ms(t);
-        let prefilled = Prefilled {
-            ids: prompt_ids.to_vec(),
+        Ok(ControlFlow::Continue(Prefilled {
+            ids,
             first_logits,
             cache,
-            rope_delta: 0,
+            rope_delta,
             start,
             timings,
-        };
-        self.decode(prefilled, opts, false, dump, &mut on_text)
+        }))
     }
 
     /// The decode loop after a prefill, shared by every prompt kind.

@@ -9,10 +9,9 @@ use candle_core::{Device, Tensor};
 
 use super::media::{prepare, PreparedMedia};
 use super::request::{Conversation, RequestOptions};
-use super::{record_prompt, GenerateOutput, Pipeline, PipelineError, Prefilled, Timings, POLL};
+use super::{GenerateOutput, Pipeline, PipelineError, Timings};
 use crate::dump::Dump;
 use crate::model::rope::{rope_index, RopeInputs};
-use crate::model::thinker::Prefill;
 use crate::prompt::placeholders::expand;
 use crate::prompt::template;
 
@@ -50,36 +49,19 @@ impl Pipeline {
             positions,
             rope_delta,
             start,
-            mut timings,
-        } = self.prepare_prompt(conversation, opts, dump.as_deref_mut())?;
-        let mut cache = self.thinker.text.new_cache();
-        let t = Instant::now();
-        let prefill = self.thinker.prefill_interruptible(
-            &embeds.unsqueeze(0)?,
-            &positions,
-            &mut cache,
-            &mut || on_text(POLL),
-        )?;
-        let hidden = match prefill {
-            Prefill::Done(hidden) => hidden,
-            Prefill::Stopped => return Ok(GenerateOutput::stopped(ids.len(), start, timings)),
-        };
-        let first_logits = if let Some(dump) = dump.as_deref_mut() {
-            let logits = self.thinker.text.logits(&hidden)?.squeeze(0)?;
-            record_prompt(dump, &ids, &positions, rope_delta, &logits)?;
-            let l = logits.dim(0)?;
-            logits.narrow(0, l - 1, 1)?.flatten_all()?.to_vec1()?
-        } else {
-            self.thinker.last_logits(&hidden)?
-        };
-        timings.prefill_ms = ms(t);
-        let prefilled = Prefilled {
-            ids,
-            first_logits,
-            cache,
-            rope_delta,
-            start,
             timings,
+        } = self.prepare_prompt(conversation, opts, dump.as_deref_mut())?;
+        let prefilled = match self.prefill_prompt(
+            ids,
+            &embeds.unsqueeze(0)?,
+            positions,
+            rope_delta,
+            (start, timings),
+            dump.as_deref_mut(),
+            &mut on_text,
+        )? {
+            ControlFlow::Continue(prefilled) => prefilled,
+            ControlFlow::Break(stopped) => return Ok(stopped),
         };
         self.decode(
             prefilled,
