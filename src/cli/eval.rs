@@ -17,16 +17,19 @@ use crate::plan::eval::{
     Prediction,
 };
 use crate::plan::feasibility::{self, feasibility};
+use crate::plan::intent::{self, intent_report};
 use crate::plan::kinematics::KinematicLimits;
 use crate::plan::remote::{run_dataset, DatasetSample, RemoteConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
-    /// Predictions (JSON Lines: token, trajectory, emotion?).
+    /// Predictions (JSON Lines: token, trajectory, emotion?, meta_action?, arousal?,
+    /// acoustic_arousal?).
     #[arg(long, requires = "gt", conflicts_with_all = ["server", "dataset"])]
     pub pred: Option<PathBuf>,
     /// Ground truth (JSON Lines: token, trajectory, mask?, objects?, ego?: the kinematic check's
-    /// starting state, as /v1/plan's `ego`).
+    /// starting state, as /v1/plan's `ego`; emotion?, meta_action?, arousal?: what the command
+    /// asked for and how it sounded, for the accuracy and per-emotion figures).
     #[arg(long, requires = "pred")]
     pub gt: Option<PathBuf>,
     /// Base URL of a running echovla server (or of a proxy in front of several); every dataset
@@ -35,7 +38,7 @@ pub struct EvalArgs {
     #[arg(long, requires = "dataset", value_delimiter = ',', num_args = 1..)]
     pub server: Vec<String>,
     /// Dataset (JSON Lines: token, image, audio, prompt?, trajectory, objects?, ego?: sent as the
-    /// request's `ego`).
+    /// request's `ego`; emotion?, meta_action?, arousal?: labels, as in --gt).
     #[arg(long, requires = "server")]
     pub dataset: Option<PathBuf>,
     /// Requests in flight at once, per --server URL.
@@ -82,6 +85,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         );
     } else {
         print!("{}", markdown_table(&[(&args.name, &report)]));
+        if let Some(intent) = &report.intent {
+            print!("\n{}", intent::markdown_table(intent));
+        }
         if let Some(kinematics) = &report.kinematics {
             print!("\n{}", feasibility::markdown_table(kinematics));
         }
@@ -122,6 +128,7 @@ pub fn report_from_files(
         problems,
     );
     report.kinematics = Some(feasibility(&predictions, &truths, limits));
+    report.intent = intent_report(&predictions, &truths, convention, protocol);
     Ok(report)
 }
 
@@ -217,5 +224,6 @@ pub fn report_from_server(
     });
     // Checked here, by this run's limits, whatever limits the server applied.
     report.kinematics = Some(feasibility(&predictions, &truths, &limits));
+    report.intent = intent_report(&predictions, &truths, args.convention, args.collision);
     Ok(report)
 }

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::ego::EgoState;
 use super::feasibility::FeasibilityReport;
 use super::geometry::{path_headings, OrientedBox};
+use super::intent::{IntentLabels, IntentReport, ModelIntent};
 use super::occupancy::sample_collisions;
 use super::types::Emotion;
 
@@ -95,6 +96,9 @@ pub struct GroundTruth {
     /// The car's state at the sample's frame: where the kinematic check starts (at rest without).
     #[serde(default)]
     pub ego: Option<EgoState>,
+    /// What the command asked for and how it sounded (optional; [`super::intent`]).
+    #[serde(flatten)]
+    pub labels: IntentLabels,
 }
 
 /// One predicted sample.
@@ -105,6 +109,9 @@ pub struct Prediction {
     /// The emotion the model inferred, for the feasibility figures per emotion.
     #[serde(default)]
     pub emotion: Option<Emotion>,
+    /// The meta action and arousal the model inferred ([`super::intent`]).
+    #[serde(flatten)]
+    pub intent: ModelIntent,
 }
 
 /// A line or sample that could not be scored, and why.
@@ -153,6 +160,10 @@ pub struct EvalReport {
     /// Share of kinematically infeasible plans and their violations, per emotion.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub kinematics: Option<FeasibilityReport>,
+    /// Meta-action / emotion accuracy, figures per commanded emotion, arousal correlation: when the
+    /// ground truth is labelled.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intent: Option<IntentReport>,
     pub problems: Vec<Problem>,
 }
 
@@ -251,6 +262,7 @@ pub fn evaluate(
         gt_collisions_excluded: (protocol == CollisionProtocol::Occupancy)
             .then(|| scored.iter().map(|m| m.excluded).sum()),
         kinematics: None,
+        intent: None,
         problems,
     }
 }

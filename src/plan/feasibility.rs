@@ -148,6 +148,7 @@ mod tests {
             mask: None,
             objects: None,
             ego,
+            labels: Default::default(),
         }
     }
 
@@ -156,6 +157,7 @@ mod tests {
             token: token.into(),
             trajectory,
             emotion,
+            intent: Default::default(),
         }
     }
 

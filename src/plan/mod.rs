@@ -7,6 +7,7 @@ pub mod ego;
 pub mod eval;
 pub mod feasibility;
 pub mod geometry;
+pub mod intent;
 pub mod kinematics;
 pub mod modulate;
 pub mod occupancy;

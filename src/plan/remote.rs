@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use super::ego::EgoState;
 use super::eval::{GroundTruth, Prediction, Problem};
 use super::geometry::OrientedBox;
+use super::intent::{IntentLabels, ModelIntent};
 use super::kinematics::PlanChecks;
 use super::types::Emotion;
 
@@ -34,6 +35,9 @@ pub struct DatasetSample {
     /// Sent as the request's `ego` part; the start of the kinematic check.
     #[serde(default)]
     pub ego: Option<EgoState>,
+    /// The command's emotion, meta action and acoustic arousal, when the dataset knows them.
+    #[serde(flatten)]
+    pub labels: IntentLabels,
 }
 
 impl DatasetSample {
@@ -44,6 +48,7 @@ impl DatasetSample {
             mask: self.mask.clone(),
             objects: self.objects.clone(),
             ego: self.ego.clone(),
+            labels: self.labels.clone(),
         }
     }
 }
@@ -60,6 +65,9 @@ pub struct SampleResult {
     /// The emotion in the server's plan.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub emotion: Option<Emotion>,
+    /// The meta action and arousal in the server's plan, and the acoustic arousal it measured.
+    #[serde(flatten)]
+    pub intent: ModelIntent,
     /// The server's own kinematic check of the plan.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checks: Option<PlanChecks>,
@@ -79,6 +87,7 @@ impl SampleResult {
                 token: self.token.clone(),
                 trajectory: w.clone(),
                 emotion: self.emotion,
+                intent: self.intent.clone(),
             }),
             (_, error) => Err(Problem {
                 file: dataset.into(),
@@ -142,7 +151,7 @@ enum Event<'a> {
     Answered {
         server: usize,
         queued: Queued<'a>,
-        outcome: Result<Answer, RequestError>,
+        outcome: Result<Box<Answer>, RequestError>,
         latency_ms: f64,
     },
     WaitedOut {
@@ -263,7 +272,9 @@ impl<'a> Dispatch<'a> {
                 let (client, base, endpoint) = (self.client, self.base_dir, s.endpoint.clone());
                 self.running.push(Box::pin(async move {
                     let started = Instant::now();
-                    let outcome = request(client, &endpoint, base, queued.sample).await;
+                    let outcome = request(client, &endpoint, base, queued.sample)
+                        .await
+                        .map(Box::new);
                     Event::Answered {
                         server,
                         queued,
@@ -301,6 +312,7 @@ impl<'a> Dispatch<'a> {
                 waypoints: Some(answer.waypoints),
                 text: answer.text,
                 emotion: answer.emotion,
+                intent: answer.intent,
                 checks: answer.checks,
                 error: None,
                 latency_ms,
@@ -360,6 +372,7 @@ fn failed(
         waypoints: None,
         text: None,
         emotion: None,
+        intent: ModelIntent::default(),
         checks: None,
         error: Some(message),
         latency_ms,
@@ -383,7 +396,18 @@ struct ResponsePlan {
     #[serde(default)]
     emotion: Option<Emotion>,
     #[serde(default)]
+    meta_action: Option<String>,
+    #[serde(default)]
+    arousal: Option<f64>,
+    #[serde(default)]
+    acoustic_arousal: Option<ResponseArousal>,
+    #[serde(default)]
     checks: Option<PlanChecks>,
+}
+
+#[derive(Deserialize)]
+struct ResponseArousal {
+    arousal: f64,
 }
 
 /// What a sample's answer contributes to the evaluation.
@@ -391,6 +415,7 @@ struct Answer {
     text: Option<String>,
     waypoints: Vec<[f64; 2]>,
     emotion: Option<Emotion>,
+    intent: ModelIntent,
     checks: Option<PlanChecks>,
 }
 
@@ -457,6 +482,11 @@ async fn request(
             text: parsed.text,
             waypoints: w.iter().map(|p| [p.x, p.y]).collect(),
             emotion: parsed.plan.emotion,
+            intent: ModelIntent {
+                meta_action: parsed.plan.meta_action,
+                arousal: parsed.plan.arousal,
+                acoustic_arousal: parsed.plan.acoustic_arousal.map(|a| a.arousal),
+            },
             checks: parsed.plan.checks,
         }),
         None => Err(RequestError::Failed(format!(
