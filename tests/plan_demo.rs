@@ -19,7 +19,7 @@ fn example(name: &str) -> std::path::PathBuf {
 #[test]
 fn plan_cli_on_the_demo_model_prints_a_trajectory() {
     let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
-        .args(["plan", "--json", "--image"])
+        .args(["plan", "--model", "demo", "--json", "--image"])
         .arg(example("front_camera.jpg"))
         .arg("--audio")
         .arg(example("turn_left_speed_up.wav"))
@@ -54,7 +54,7 @@ fn plan_cli_on_the_demo_model_prints_a_trajectory() {
 
     // Streaming form: the CoT, then the parsed plan.
     let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
-        .args(["plan", "--image"])
+        .args(["plan", "--model", "demo", "--image"])
         .arg(example("front_camera.jpg"))
         .arg("--audio")
         .arg(example("turn_left_speed_up.wav"))
@@ -142,7 +142,15 @@ fn unconstrained_random_output_does_not_parse() {
 fn plan_cli_checks_the_demo_models_noisy_plans_from_the_ego_state() {
     let ego = r#"{"speed_mps": 8.0, "acceleration_mps2": 0.0, "yaw_rate_rps": 0.0, "navigation": "turn left in 80 m"}"#;
     let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
-        .args(["plan", "--json", "--on-infeasible", "clamp", "--ego", ego])
+        .args([
+            "plan",
+            "--model",
+            "demo",
+            "--json",
+            "--on-infeasible",
+            "clamp",
+        ])
+        .args(["--ego", ego])
         .args(["--frame-timestamp-s", "12.4", "--image"])
         .arg(example("front_camera.jpg"))
         .arg("--audio")
@@ -178,7 +186,8 @@ fn plan_cli_checks_the_demo_models_noisy_plans_from_the_ego_state() {
 
     // Rejected: the command fails and says why.
     let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
-        .args(["plan", "--on-infeasible", "reject", "--ego", ego, "--image"])
+        .args(["plan", "--model", "demo", "--on-infeasible", "reject"])
+        .args(["--ego", ego, "--image"])
         .arg(example("front_camera.jpg"))
         .arg("--audio")
         .arg(example("turn_left_speed_up.wav"))
@@ -192,6 +201,8 @@ fn plan_cli_checks_the_demo_models_noisy_plans_from_the_ego_state() {
     let out = Command::new(env!("CARGO_BIN_EXE_echovla"))
         .args([
             "plan",
+            "--model",
+            "demo",
             "--ego",
             r#"{"speed_mps": -3, "acceleration_mps2": 0, "yaw_rate_rps": 0}"#,
         ])

@@ -1,4 +1,4 @@
-//! `echovla serve` as a process: the demo model when no `--model` is given, and a graceful exit on a
+//! `echovla serve` as a process: the demo model by name (`--model demo`), and a graceful exit on a
 //! real SIGTERM.
 
 use std::io::{BufRead, BufReader};
@@ -11,6 +11,8 @@ async fn serve_starts_the_demo_model_and_exits_cleanly_on_sigterm() {
     let mut child = Command::new(env!("CARGO_BIN_EXE_echovla"))
         .args([
             "serve",
+            "--model",
+            "demo",
             "--host",
             "127.0.0.1",
             "--port",

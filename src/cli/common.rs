@@ -9,7 +9,8 @@ use crate::weights::{parse_dtype, LoadOptions};
 
 #[derive(Debug, Clone, Args)]
 pub struct ModelArgs {
-    /// Model directory, or a Hugging Face repo id already in the local cache.
+    /// Model directory, a Hugging Face repo id already in the local cache, `echovla-mini` (the
+    /// bundled model, the default) or `demo` (random weights, built in memory).
     #[arg(long)]
     pub model: Option<String>,
     /// Weight dtype: f32 (CPU default), bf16 (CUDA default) or f16.
@@ -143,23 +144,16 @@ impl SamplingArgs {
     }
 }
 
-/// The model named by `--model`, or the built-in demo model (random weights) when none is given.
+/// The model named by `--model`: a checkpoint, `demo` (random weights), or the bundled
+/// `echovla-mini` when none is given.
 pub fn load_pipeline(args: &ModelArgs) -> anyhow::Result<crate::pipeline::Pipeline> {
     let device = args.device()?;
-    match &args.model {
-        Some(model) => Ok(crate::pipeline::Pipeline::load(
-            model,
-            &device,
-            &args.load_options()?,
-        )?),
-        None => {
-            if args.lora.is_some() {
-                anyhow::bail!("--lora needs --model (the demo model has random weights)");
-            }
-            eprintln!("{}", crate::pipeline::DEMO_NOTICE);
-            Ok(crate::pipeline::Pipeline::demo(&device)?)
-        }
+    let pipeline =
+        crate::pipeline::Pipeline::open(args.model.as_deref(), &device, &args.load_options()?)?;
+    if pipeline.is_demo() {
+        eprintln!("{}", crate::pipeline::DEMO_NOTICE);
     }
+    Ok(pipeline)
 }
 
 /// Reads a file for a request, naming it in the error.

@@ -140,14 +140,11 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let frame = args.trajectory_frame;
     let plan_checks = args.checks.config()?;
     let load = move || {
-        let mut pipeline = match &model {
-            Some(model) => Pipeline::load(model, &device, &load_options),
-            None => {
-                tracing::warn!("{}", crate::pipeline::DEMO_NOTICE);
-                Pipeline::demo(&device)
-            }
+        let mut pipeline =
+            Pipeline::open(model.as_deref(), &device, &load_options).map_err(|e| e.to_string())?;
+        if pipeline.is_demo() {
+            tracing::warn!("{}", crate::pipeline::DEMO_NOTICE);
         }
-        .map_err(|e| e.to_string())?;
         pipeline.plan_frame = frame;
         pipeline.plan_checks = plan_checks;
         PipelineBackend::new(pipeline).map_err(|e| e.to_string())

@@ -8,6 +8,9 @@ use crate::weights::WeightsError;
 pub enum PipelineError {
     #[error(transparent)]
     Load(#[from] WeightsError),
+    /// No `--model` was given and the bundled model's directory is nowhere to be found.
+    #[error("the built-in model echovla-mini is not installed (looked in: {searched}); pass --model DIR, or --model demo for the random-weights demo")]
+    BuiltinModelMissing { searched: String },
     /// Kept for `Pipeline::load` until it moves to [`PipelineError::Model`] (which keeps the source).
     /// Building the model from its weights (a missing tensor, a shape).
     #[error("loading weights: {0}")]

@@ -2,6 +2,7 @@
 //! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
 
 mod batch;
+pub mod builtin;
 mod decoding;
 mod demo;
 pub mod driving_prompt;
