@@ -1,20 +1,115 @@
 //! The safetensors files of a checkpoint: a single `model.safetensors`, or shards listed by
-//! `model.safetensors.index.json`. Files are memory-mapped; a tensor is read only when asked for, so
-//! the talker and token2wav tensors of a full Omni checkpoint never reach memory.
+//! `model.safetensors.index.json`. Headers are read once at open; a tensor's bytes are read only when
+//! it is asked for (so the talker and token2wav tensors of a full Omni checkpoint never reach
+//! memory), straight from the file into the tensor's own buffer: no mapping of the file stays
+//! resident beside the copy, so loading peaks at the weights' size plus one dtype conversion.
 
 use std::collections::HashMap;
+use std::fs::File;
+use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
-use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{Device, Tensor};
+use safetensors::tensor::Metadata;
 
 use super::WeightsError;
 
 pub struct Shards {
     files: Vec<PathBuf>,
-    mmaps: Vec<MmapedSafetensors>,
+    shards: Vec<ShardFile>,
     /// tensor name → index into `files`.
     routing: HashMap<String, usize>,
+}
+
+/// One open safetensors file: its validated header and where its data starts.
+struct ShardFile {
+    file: File,
+    metadata: Metadata,
+    data_start: u64,
+}
+
+impl ShardFile {
+    fn open(path: &Path) -> Result<Self, WeightsError> {
+        let bad = |message: String| WeightsError::BadFile {
+            path: path.to_path_buf(),
+            message,
+        };
+        let file = File::open(path).map_err(|source| WeightsError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        // The header is validated by safetensors itself (offsets contiguous, sizes matching shapes,
+        // the data filling the file); only the header's pages of the mapping are touched, and the
+        // mapping is dropped before any tensor is read.
+        // SAFETY: mapped read-only and only for the duration of this parse.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| WeightsError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let (header_len, metadata) = safetensors::SafeTensors::read_metadata(&map)
+            .map_err(|e| bad(format!("not a valid safetensors file: {e}")))?;
+        drop(map);
+        Ok(Self {
+            file,
+            metadata,
+            data_start: 8 + header_len as u64,
+        })
+    }
+
+    /// Reads one tensor into a buffer of its stored dtype (one read, no intermediate copy).
+    fn load(&self, name: &str, device: &Device) -> Result<Tensor, String> {
+        use safetensors::Dtype as St;
+        let info = self
+            .metadata
+            .info(name)
+            .ok_or_else(|| format!("no tensor {name}"))?;
+        let offset = self.data_start + info.data_offsets.0 as u64;
+        let shape = info.shape.clone();
+        let n: usize = shape.iter().product();
+        let tensor = match info.dtype {
+            St::F32 => Tensor::from_vec(self.read_words::<f32>(offset, n)?, shape, &Device::Cpu),
+            St::F64 => Tensor::from_vec(self.read_words::<f64>(offset, n)?, shape, &Device::Cpu),
+            St::F16 => {
+                let bits = self.read_words::<u16>(offset, n)?;
+                let v: Vec<half::f16> = bits.into_iter().map(half::f16::from_bits).collect();
+                Tensor::from_vec(v, shape, &Device::Cpu)
+            }
+            St::BF16 => {
+                let bits = self.read_words::<u16>(offset, n)?;
+                let v: Vec<half::bf16> = bits.into_iter().map(half::bf16::from_bits).collect();
+                Tensor::from_vec(v, shape, &Device::Cpu)
+            }
+            St::I64 => Tensor::from_vec(self.read_words::<i64>(offset, n)?, shape, &Device::Cpu),
+            St::U32 => Tensor::from_vec(self.read_words::<u32>(offset, n)?, shape, &Device::Cpu),
+            St::U8 => Tensor::from_vec(self.read_words::<u8>(offset, n)?, shape, &Device::Cpu),
+            other => return Err(format!("tensor {name} has unsupported dtype {other:?}")),
+        }
+        .map_err(|e| e.to_string())?;
+        if device.is_cpu() {
+            Ok(tensor)
+        } else {
+            tensor.to_device(device).map_err(|e| e.to_string())
+        }
+    }
+
+    /// `n` little-endian words at `offset` (safetensors is little-endian, as every host candle
+    /// runs on).
+    fn read_words<T: bytemuck::Pod + Default>(
+        &self,
+        offset: u64,
+        n: usize,
+    ) -> Result<Vec<T>, String> {
+        let mut words = vec![T::default(); n];
+        self.file
+            .read_exact_at(bytemuck::cast_slice_mut(&mut words), offset)
+            .map_err(|e| {
+                format!(
+                    "reading {} bytes at {offset}: {e}",
+                    n * std::mem::size_of::<T>()
+                )
+            })?;
+        Ok(words)
+    }
 }
 
 /// Metadata of one stored tensor.
@@ -44,7 +139,7 @@ impl Shards {
                 what: "weights (model.safetensors or model.safetensors.index.json)",
             });
         };
-        let mut mmaps = Vec::with_capacity(files.len());
+        let mut shards = Vec::with_capacity(files.len());
         let mut routing = HashMap::new();
         for (i, file) in files.iter().enumerate() {
             if !file.is_file() {
@@ -53,24 +148,18 @@ impl Shards {
                     what: "weight shard named by the index",
                 });
             }
-            // SAFETY: the file is mapped read-only; like every mmap-based loader we rely on it not
-            // being truncated while the model is loaded.
-            let mmap =
-                unsafe { MmapedSafetensors::new(file) }.map_err(|e| WeightsError::BadFile {
-                    path: file.clone(),
-                    message: format!("not a valid safetensors file: {e}"),
-                })?;
-            for (name, _) in mmap.tensors() {
+            let shard = ShardFile::open(file)?;
+            for name in shard.metadata.tensors().into_keys() {
                 routing.insert(name, i);
             }
-            mmaps.push(mmap);
+            shards.push(shard);
         }
         if let Some(weight_map) = &weight_map {
             check_index_consistency(&index, weight_map, &files, &routing)?;
         }
         Ok(Self {
             files,
-            mmaps,
+            shards,
             routing,
         })
     }
@@ -86,13 +175,13 @@ impl Shards {
     /// All tensor names with their metadata (headers only; nothing is read).
     pub fn infos(&self) -> Vec<(String, TensorInfo)> {
         let mut out = Vec::with_capacity(self.routing.len());
-        for mmap in &self.mmaps {
-            for (name, view) in mmap.tensors() {
+        for shard in &self.shards {
+            for (name, info) in shard.metadata.tensors() {
                 out.push((
                     name,
                     TensorInfo {
-                        dtype: view.dtype(),
-                        shape: view.shape().to_vec(),
+                        dtype: info.dtype,
+                        shape: info.shape.clone(),
                     },
                 ));
             }
@@ -103,10 +192,10 @@ impl Shards {
 
     pub fn info(&self, name: &str) -> Option<TensorInfo> {
         let i = *self.routing.get(name)?;
-        let view = self.mmaps[i].get(name).ok()?;
+        let info = self.shards[i].metadata.info(name)?;
         Some(TensorInfo {
-            dtype: view.dtype(),
-            shape: view.shape().to_vec(),
+            dtype: info.dtype,
+            shape: info.shape.clone(),
         })
     }
 
@@ -120,7 +209,7 @@ impl Shards {
         let Some(&i) = self.routing.get(name) else {
             candle_core::bail!("tensor {name} not found in {}", self.describe())
         };
-        self.mmaps[i].load(name, device).map_err(|e| {
+        self.shards[i].load(name, device).map_err(|e| {
             candle_core::Error::Msg(format!(
                 "{}: cannot read tensor {name}: {e}",
                 self.files[i].display()
