@@ -85,6 +85,76 @@ impl KvCache {
     }
 }
 
+/// An owned copy of the first tokens of every layer of a [`KvCache`] (the prefix cache's entry):
+/// nothing it holds is shared with the cache it was taken from, which goes on writing in place.
+#[derive(Debug, Clone)]
+pub struct KvSnapshot {
+    layers: Vec<(Tensor, Tensor)>,
+    len: usize,
+}
+
+impl KvSnapshot {
+    /// Tokens it holds.
+    pub fn seq_len(&self) -> usize {
+        self.len
+    }
+
+    /// Bytes of its keys and values.
+    pub fn bytes(&self) -> usize {
+        self.layers
+            .iter()
+            .map(|(k, v)| (k.elem_count() + v.elem_count()) * k.dtype().size_in_bytes())
+            .sum()
+    }
+}
+
+impl KvCache {
+    /// A copy of the first `len` cached tokens.
+    pub fn snapshot(&self, len: usize) -> Result<KvSnapshot> {
+        if len > self.len {
+            candle_core::bail!("a snapshot of {len} tokens from a cache of {}", self.len)
+        }
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| match (&l.k, &l.v) {
+                (Some(k), Some(v)) => Ok((owned_prefix(k, len)?, owned_prefix(v, len)?)),
+                _ => candle_core::bail!("a snapshot of a layer that was never written"),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(KvSnapshot { layers, len })
+    }
+
+    /// Replaces the contents with a copy of `snapshot` (room for more tokens is made as usual).
+    pub fn restore(&mut self, snapshot: &KvSnapshot) -> Result<()> {
+        if snapshot.layers.len() != self.layers.len() {
+            candle_core::bail!(
+                "a snapshot of {} layers restored into a cache of {}",
+                snapshot.layers.len(),
+                self.layers.len()
+            )
+        }
+        self.reset();
+        self.reserve(snapshot.len);
+        let capacity = self.capacity;
+        for (slot, (k, v)) in self.layers.iter_mut().zip(&snapshot.layers) {
+            write(&mut slot.k, k, 0, capacity)?;
+            write(&mut slot.v, v, 0, capacity)?;
+        }
+        self.len = snapshot.len;
+        Ok(())
+    }
+}
+
+/// The first `len` tokens of a layer buffer, in a buffer of their own.
+fn owned_prefix(buf: &Tensor, len: usize) -> Result<Tensor> {
+    let mut shape = buf.dims().to_vec();
+    shape[SEQ_DIM] = len;
+    let out = Tensor::zeros(shape, buf.dtype(), buf.device())?;
+    out.slice_set(&buf.narrow(SEQ_DIM, 0, len)?.contiguous()?, SEQ_DIM, 0)?;
+    Ok(out)
+}
+
 /// Writes `src` at `start` into `buf`, (re)allocating it to `capacity` when too small.
 fn write(buf: &mut Option<Tensor>, src: &Tensor, start: usize, capacity: usize) -> Result<Tensor> {
     let needs_alloc = match buf {
@@ -113,6 +183,43 @@ fn write(buf: &mut Option<Tensor>, src: &Tensor, start: usize, capacity: usize) 
 mod tests {
     use super::*;
     use candle_core::{DType, Device};
+
+    #[test]
+    fn a_snapshot_is_a_copy_that_restores_exactly() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut cache = KvCache::new(2, 4);
+        let kv = |seed: f32, n: usize| {
+            Tensor::arange(0f32, (2 * n * 3) as f32, &dev)?
+                .affine(1.0, seed as f64)?
+                .reshape((1, 2, n, 3))
+        };
+        cache.reserve(3);
+        for layer in 0..2 {
+            cache.append(layer, &kv(layer as f32, 3)?, &kv(10.0 + layer as f32, 3)?)?;
+        }
+        cache.commit(3);
+        let snap = cache.snapshot(2)?;
+        assert_eq!(snap.seq_len(), 2);
+        assert_eq!(snap.bytes(), 2 * 2 * (2 * 2 * 3) * 4);
+        // The source goes on writing in place over the snapshotted rows: the snapshot keeps its own.
+        cache.truncate(1);
+        cache.reserve(1);
+        for layer in 0..2 {
+            cache.append(layer, &kv(100.0, 1)?, &kv(100.0, 1)?)?;
+        }
+        cache.commit(1);
+        let mut restored = KvCache::new(2, 4);
+        restored.restore(&snap)?;
+        assert_eq!(restored.seq_len(), 2);
+        restored.reserve(1);
+        let (k, _) = restored.append(0, &kv(7.0, 1)?, &kv(7.0, 1)?)?;
+        let want = kv(0.0, 3)?.narrow(2, 0, 2)?;
+        assert_eq!(
+            k.narrow(2, 0, 2)?.flatten_all()?.to_vec1::<f32>()?,
+            want.flatten_all()?.to_vec1::<f32>()?
+        );
+        Ok(())
+    }
 
     #[test]
     fn grows_truncates_and_keeps_contents() -> Result<()> {

@@ -10,6 +10,7 @@ use candle_core::Tensor;
 use super::decoding::DecodeState;
 use super::multimodal::PreparedPrompt;
 use super::plan::PlanOutput;
+use super::prefix_cache::PrefixKey;
 use super::request::{Conversation, PlanInputs, PlanRequest, RequestOptions};
 use super::{media, GenerateOutput, Pipeline, PipelineError, Timings};
 use crate::audio::wav::AudioClip;
@@ -37,6 +38,8 @@ pub struct Sequence {
     embeds: Tensor,
     positions: Positions3,
     rope_delta: i64,
+    /// Where its prompt may be cut for the prefix cache (stored once prefilled).
+    cuts: Vec<PrefixKey>,
     cache: KvCache,
     /// Prompt tokens already in the cache.
     prefilled: usize,
@@ -115,18 +118,23 @@ impl Pipeline {
     ) -> Result<Sequence, PipelineError> {
         let constrain = options.constrain_cot.unwrap_or(self.is_demo());
         let decode = DecodeState::new(self, &prompt.ids, &options.generate, constrain)?;
+        let mut cache = self.thinker.text.new_cache();
+        let prefilled = self.restore_prefix(&mut cache, &prompt.cuts)?;
+        let mut timings = prompt.timings;
+        timings.prefix_cached_tokens = prefilled;
         Ok(Sequence {
             embeds: prompt.embeds.unsqueeze(0)?,
             prompt_ids: prompt.ids,
             positions: prompt.positions,
             rope_delta: prompt.rope_delta,
-            cache: self.thinker.text.new_cache(),
-            prefilled: 0,
+            cuts: prompt.cuts,
+            cache,
+            prefilled,
             decode,
             logits: None,
             max_new_tokens: options.generate.max_new_tokens,
             start: prompt.start,
-            timings: prompt.timings,
+            timings,
             finish,
         })
     }
@@ -154,6 +162,7 @@ impl Pipeline {
         seq.prefilled = end;
         if end == l {
             seq.logits = Some(self.thinker.last_logits(&hidden)?);
+            self.prefix_cache.insert(&seq.cache, &seq.cuts);
         }
         seq.timings.prefill_ms += t.elapsed().as_secs_f64() * 1e3;
         Ok(end == l)

@@ -172,6 +172,7 @@ impl Pipeline {
             dtype,
             plan_frame: Default::default(),
             plan_checks: Default::default(),
+            prefix_cache: Default::default(),
             grammar: Default::default(),
         })
     }

@@ -10,6 +10,7 @@ mod error;
 pub mod media;
 mod multimodal;
 mod plan;
+pub mod prefix_cache;
 pub mod request;
 pub mod session;
 pub mod timings;
@@ -34,6 +35,7 @@ use decoding::DecodeState;
 use crate::dump::Dump;
 use crate::generate::constraint::{canonical_cot_regex, CompiledGrammar};
 use crate::generate::{self, FinishReason, SamplingParams, Usage};
+use crate::model::kv_cache::KvCache;
 use crate::model::text::Positions3;
 use crate::model::thinker::Prefill;
 use crate::model::thinker::Thinker;
@@ -57,6 +59,8 @@ pub struct Pipeline {
     pub plan_frame: crate::plan::Frame,
     /// The kinematic check of every parsed plan: its limits and what an infeasible plan gets.
     pub plan_checks: crate::plan::kinematics::PlanCheckConfig,
+    /// KV of prompt prefixes shared by requests (system prompt, a repeated camera frame).
+    pub prefix_cache: prefix_cache::PrefixCache,
     grammar: std::sync::OnceLock<Result<CompiledGrammar, String>>,
 }
 
@@ -129,6 +133,7 @@ impl Pipeline {
             dtype: ckpt.dtype,
             plan_frame: Default::default(),
             plan_checks: Default::default(),
+            prefix_cache: Default::default(),
             grammar: Default::default(),
         })
     }
@@ -161,6 +166,7 @@ impl Pipeline {
             &embeds,
             positions,
             0,
+            &[],
             (start, timings),
             dump.as_deref_mut(),
             &mut on_text,
@@ -173,7 +179,9 @@ impl Pipeline {
 
     /// Prefills a prompt (embeddings `[1, L, D]`) into a fresh KV cache and takes the first logits
     /// (all positions' when dumping): the decode's starting point, or `Break` with the stopped
-    /// output when the caller cancelled during the prefill.
+    /// output when the caller cancelled during the prefill. The longest of `cuts` in the prefix
+    /// cache is restored instead of prefilled, and every cut is cached afterwards (not when
+    /// dumping, which wants every position's logits).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn prefill_prompt(
         &self,
@@ -181,26 +189,32 @@ impl Pipeline {
         embeds: &Tensor,
         positions: Positions3,
         rope_delta: i64,
+        cuts: &[prefix_cache::PrefixKey],
         (start, mut timings): (Instant, Timings),
         dump: Option<&mut Dump>,
         on_text: &mut impl FnMut(&str) -> ControlFlow<()>,
     ) -> Result<ControlFlow<GenerateOutput, Prefilled>, PipelineError> {
         let mut cache = self.thinker.text.new_cache();
         let t = Instant::now();
-        let hidden =
-            match self
-                .thinker
-                .prefill_interruptible(embeds, &positions, &mut cache, &mut || on_text(POLL))?
-            {
-                Prefill::Done(hidden) => hidden,
-                Prefill::Stopped => {
-                    return Ok(ControlFlow::Break(GenerateOutput::stopped(
-                        ids.len(),
-                        start,
-                        timings,
-                    )))
-                }
-            };
+        let cuts = if dump.is_some() { &[][..] } else { cuts };
+        let cached = self.restore_prefix(&mut cache, cuts)?;
+        timings.prefix_cached_tokens = cached;
+        let l = ids.len();
+        let hidden = match self.thinker.prefill_interruptible(
+            &embeds.narrow(1, cached, l - cached)?,
+            &positions.slice(cached, l),
+            &mut cache,
+            &mut || on_text(POLL),
+        )? {
+            Prefill::Done(hidden) => hidden,
+            Prefill::Stopped => {
+                return Ok(ControlFlow::Break(GenerateOutput::stopped(
+                    ids.len(),
+                    start,
+                    timings,
+                )))
+            }
+        };
         let first_logits = if let Some(dump) = dump {
             let logits = self.thinker.text.logits(&hidden)?.squeeze(0)?;
             record_prompt(dump, &ids, &positions, rope_delta, &logits)?;
@@ -209,6 +223,7 @@ impl Pipeline {
         } else {
             self.thinker.last_logits(&hidden)?
         };
+        self.prefix_cache.insert(&cache, cuts);
         timings.prefill_ms = ms(t);
         Ok(ControlFlow::Continue(Prefilled {
             ids,
@@ -218,6 +233,21 @@ impl Pipeline {
             start,
             timings,
         }))
+    }
+
+    /// Restores the longest cached prefix among `cuts` into the (empty) `cache`; its length.
+    pub(crate) fn restore_prefix(
+        &self,
+        cache: &mut KvCache,
+        cuts: &[prefix_cache::PrefixKey],
+    ) -> Result<usize, PipelineError> {
+        match self.prefix_cache.lookup(cuts) {
+            Some(snapshot) => {
+                cache.restore(&snapshot)?;
+                Ok(snapshot.seq_len())
+            }
+            None => Ok(0),
+        }
     }
 
     /// The decode loop after a prefill, shared by every prompt kind.

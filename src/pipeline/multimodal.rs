@@ -8,6 +8,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 
 use super::media::{prepare, PreparedMedia};
+use super::prefix_cache::prefix_cuts;
 use super::request::{Conversation, RequestOptions};
 use super::{GenerateOutput, Pipeline, PipelineError, Timings};
 use crate::dump::Dump;
@@ -30,6 +31,8 @@ pub(crate) struct PreparedPrompt {
     pub embeds: Tensor,
     pub positions: crate::model::text::Positions3,
     pub rope_delta: i64,
+    /// Where the prompt may be cut for the prefix cache.
+    pub cuts: Vec<super::prefix_cache::PrefixKey>,
     pub start: Instant,
     pub timings: Timings,
 }
@@ -48,6 +51,7 @@ impl Pipeline {
             embeds,
             positions,
             rope_delta,
+            cuts,
             start,
             timings,
         } = self.prepare_prompt(conversation, opts, dump.as_deref_mut())?;
@@ -56,6 +60,7 @@ impl Pipeline {
             &embeds.unsqueeze(0)?,
             positions,
             rope_delta,
+            &cuts,
             (start, timings),
             dump.as_deref_mut(),
             &mut on_text,
@@ -119,11 +124,17 @@ impl Pipeline {
                 use_audio_in_video: media.use_audio_in_video,
             },
         )?;
+        let cuts = if self.prefix_cache.is_enabled() {
+            prefix_cuts(&ids, &self.tokenizer.special, &media)
+        } else {
+            Vec::new()
+        };
         Ok(PreparedPrompt {
             ids,
             embeds,
             positions,
             rope_delta,
+            cuts,
             start,
             timings,
         })

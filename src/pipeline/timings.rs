@@ -10,6 +10,8 @@ pub struct Timings {
     pub vision_encoder_ms: f64,
     /// Decoder prefill only.
     pub prefill_ms: f64,
+    /// Prompt tokens restored from the prefix cache instead of prefilled.
+    pub prefix_cached_tokens: usize,
     /// From the start of the request to the first generated token, everything included.
     pub ttft_ms: f64,
     pub decode_tokens_per_s: f64,
