@@ -80,6 +80,12 @@ async fn concurrent_requests_are_batched_and_each_gets_its_own_tokens() {
         "steps decoded several sequences at once: {sum} sequence-steps in {count} steps"
     );
     assert!(count < 6.0 * 24.0, "fewer steps than tokens: {count}");
+    // The second round found the driving prompt's system message in the prefix cache.
+    assert!(
+        metric(&text, "echovla_prefix_cache_hits_total") >= 6.0,
+        "{text}"
+    );
+    assert!(metric(&text, "echovla_prefix_cache_hit_tokens_total") > 0.0);
     server.stop().await;
 }
 

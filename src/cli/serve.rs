@@ -8,6 +8,7 @@ use clap::Args;
 
 use super::common::ModelArgs;
 use crate::engine::{Engine, EngineConfig, EngineState, PipelineBackend};
+use crate::pipeline::prefix_cache::PrefixCache;
 use crate::pipeline::Pipeline;
 use crate::plan::Frame;
 use crate::server::{shutdown, ApiKey, Limits, Server, ServerConfig};
@@ -37,6 +38,10 @@ pub struct ServeArgs {
     /// max_new_tokens; a request that does not fit waits. Default: no cap.
     #[arg(long)]
     pub kv_cache_mb: Option<usize>,
+    /// Memory (MiB) for the KV of prompt prefixes shared by requests (system prompt, a camera
+    /// frame sent again), evicted least recently used first; 0 turns the prefix cache off.
+    #[arg(long, default_value_t = 256)]
+    pub prefix_cache_mb: usize,
     #[arg(long, default_value_t = 32 * 1024 * 1024)]
     pub max_body_bytes: usize,
     /// All audio of one request together (every clip), in seconds.
@@ -138,6 +143,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let load_options = args.model.load_options()?;
     let model = args.model.model.clone();
     let frame = args.trajectory_frame;
+    let prefix_cache_bytes = args.prefix_cache_mb.saturating_mul(1 << 20);
     let plan_checks = args.checks.config()?;
     let load = move || {
         let mut pipeline =
@@ -146,6 +152,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             tracing::warn!("{}", crate::pipeline::DEMO_NOTICE);
         }
         pipeline.plan_frame = frame;
+        pipeline.prefix_cache = PrefixCache::new(prefix_cache_bytes);
         pipeline.plan_checks = plan_checks;
         PipelineBackend::new(pipeline).map_err(|e| e.to_string())
     };

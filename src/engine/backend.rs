@@ -18,6 +18,11 @@ pub trait Backend: Send + 'static {
         None
     }
 
+    /// The prefix cache's counters, where the backend has one (for `/metrics`).
+    fn prefix_cache_stats(&self) -> Option<crate::pipeline::prefix_cache::PrefixCacheStats> {
+        None
+    }
+
     /// Takes the server's limits (what the pipeline accepts), once, after loading.
     fn apply_limits(&mut self, limits: &RequestLimits) {
         let _ = limits;

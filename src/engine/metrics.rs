@@ -72,6 +72,10 @@ pub const TTFT: &str = "echovla_time_to_first_token_seconds";
 pub const QUEUE_WAIT: &str = "echovla_queue_wait_seconds";
 pub const JOB_DURATION: &str = "echovla_job_duration_seconds";
 pub const DECODE_BATCH: &str = "echovla_decode_batch_size";
+pub const PREFIX_LOOKUPS: &str = "echovla_prefix_cache_lookups_total";
+pub const PREFIX_HITS: &str = "echovla_prefix_cache_hits_total";
+pub const PREFIX_HIT_TOKENS: &str = "echovla_prefix_cache_hit_tokens_total";
+pub const PREFIX_BYTES: &str = "echovla_prefix_cache_bytes";
 
 /// How a job ended: the `outcome` label of [`JOBS`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -114,6 +118,10 @@ pub struct EngineMetrics {
     pub job_duration: Histogram,
     /// Sequences in each batched decode step.
     pub decode_batch: Histogram,
+    prefix_lookups: Counter,
+    prefix_hits: Counter,
+    prefix_hit_tokens: Counter,
+    prefix_bytes: Gauge,
     registry: MetricsRegistry,
 }
 
@@ -153,6 +161,18 @@ impl EngineMetrics {
             None,
             "Sequences decoded together in one batched step (continuous batching).",
         );
+        r.describe_counter(
+            PREFIX_LOOKUPS,
+            None,
+            "Prompts looked up in the prefix cache.",
+        );
+        r.describe_counter(PREFIX_HITS, None, "Prompts that found a cached prefix.");
+        r.describe_counter(
+            PREFIX_HIT_TOKENS,
+            None,
+            "Prompt tokens restored from the prefix cache instead of prefilled.",
+        );
+        r.describe_gauge(PREFIX_BYTES, None, "Bytes of KV held by the prefix cache.");
         // Register every labelled series at zero so that scrapers see them before the first event.
         for reason in CancelReason::ALL {
             let _ = r.counter(CANCELLATIONS, &[("reason", reason.as_str())]);
@@ -168,8 +188,20 @@ impl EngineMetrics {
             queue_wait: r.histogram(QUEUE_WAIT, &[]),
             job_duration: r.histogram(JOB_DURATION, &[]),
             decode_batch: r.histogram(DECODE_BATCH, &[]),
+            prefix_lookups: r.counter(PREFIX_LOOKUPS, &[]),
+            prefix_hits: r.counter(PREFIX_HITS, &[]),
+            prefix_hit_tokens: r.counter(PREFIX_HIT_TOKENS, &[]),
+            prefix_bytes: r.gauge(PREFIX_BYTES, &[]),
             registry: registry.clone(),
         }
+    }
+
+    /// Copies the backend's prefix-cache counters (they count in the pipeline).
+    pub fn prefix_cache(&self, stats: &crate::pipeline::prefix_cache::PrefixCacheStats) {
+        self.prefix_lookups.absolute(stats.lookups);
+        self.prefix_hits.absolute(stats.hits);
+        self.prefix_hit_tokens.absolute(stats.hit_tokens);
+        self.prefix_bytes.set(stats.bytes as f64);
     }
 
     pub fn cancelled(&self, reason: CancelReason) {

@@ -43,6 +43,13 @@ impl Backend for PipelineBackend {
         Some(self)
     }
 
+    fn prefix_cache_stats(&self) -> Option<crate::pipeline::prefix_cache::PrefixCacheStats> {
+        self.pipeline
+            .prefix_cache
+            .is_enabled()
+            .then(|| self.pipeline.prefix_cache.stats())
+    }
+
     fn apply_limits(&mut self, limits: &RequestLimits) {
         self.pipeline.limits = limits.clone();
     }

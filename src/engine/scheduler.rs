@@ -58,6 +58,9 @@ pub(super) fn run<B: Backend>(shared: &Shared, backend: &mut B, config: &EngineC
                 waiting.push(r);
             }
         }
+        if let Some(stats) = backend.prefix_cache_stats() {
+            shared.metrics.prefix_cache(&stats);
+        }
         admit(&mut running, &mut waiting, kv_budget);
         stop_cancelled(shared, backend, &mut running);
         stop_cancelled(shared, backend, &mut waiting);

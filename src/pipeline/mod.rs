@@ -166,7 +166,11 @@ impl Pipeline {
             &embeds,
             positions,
             0,
-            &[],
+            &prefix_cache::prefix_cuts(
+                prompt_ids,
+                &self.tokenizer.special,
+                &media::PreparedMedia::default(),
+            ),
             (start, timings),
             dump.as_deref_mut(),
             &mut on_text,

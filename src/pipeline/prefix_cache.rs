@@ -2,8 +2,8 @@
 //! the fixed start of the driving turn, a camera frame sent again — computed once and restored into
 //! later requests' caches, so that only the rest of their prompt is prefilled.
 //!
-//! A prefix is cut only at a media boundary (just before a `<|vision_bos|>` / `<|audio_bos|>`, just
-//! after its end token), and keyed by its token ids together with a digest of every media item it
+//! A prefix is cut only at a message or media boundary (just after an `<|im_end|>`, just before a
+//! `<|vision_bos|>` / `<|audio_bos|>`, just after its end token), and keyed by its token ids together with a digest of every media item it
 //! contains (the preprocessed pixels / log-mel features and their grids), since placeholder tokens
 //! alone do not say what they stand for. Entries are bounded in bytes and evicted least recently
 //! used first. Prompts with audio interleaved in video are not cached (their placeholders are not one
@@ -154,7 +154,7 @@ impl PrefixCache {
     }
 }
 
-/// The cuts of a prompt, shortest first: every media boundary strictly inside it (at least one token
+/// The cuts of a prompt, shortest first: every message and media boundary strictly inside it (at least one token
 /// is left to prefill, for the first logits). None when audio is interleaved in video.
 pub fn prefix_cuts(ids: &[u32], special: &SpecialTokens, media: &PreparedMedia) -> Vec<PrefixKey> {
     if media.use_audio_in_video {
@@ -194,8 +194,8 @@ pub fn prefix_cuts(ids: &[u32], special: &SpecialTokens, media: &PreparedMedia) 
             }
         }
         previous = Some(id);
-        let ends_media = id == special.vision_eos || id == special.audio_eos;
-        if ends_media && i + 1 < ids.len() {
+        let ends_part = id == special.vision_eos || id == special.audio_eos || id == special.im_end;
+        if ends_part && i + 1 < ids.len() {
             cuts.push(PrefixKey {
                 len: i + 1,
                 key: hasher.clone().finish(),
@@ -295,11 +295,11 @@ mod tests {
         }
     }
 
-    // system text, image, audio, text
-    const IDS: [u32; 13] = [1, 2, 3, 10, 12, 12, 11, 20, 22, 22, 21, 4, 5];
+    // system message, image, audio, text
+    const IDS: [u32; 13] = [1, 2, 31, 10, 12, 12, 11, 20, 22, 22, 21, 4, 5];
 
     #[test]
-    fn cuts_at_media_boundaries_keyed_by_content() {
+    fn cuts_at_message_and_media_boundaries_keyed_by_content() {
         let s = special();
         let a = prefix_cuts(&IDS, &s, &media(0.5, 0.1));
         assert_eq!(a.iter().map(|c| c.len).collect::<Vec<_>>(), vec![3, 7, 11]);
