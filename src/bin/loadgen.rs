@@ -58,6 +58,9 @@ struct Sample {
     latency: Duration,
     ttft: Option<Duration>,
     completion_tokens: u64,
+    /// Streaming: the time between successive tokens, in ms (a chunk of k tokens after a gap g
+    /// counts as k gaps of g / k).
+    token_gaps_ms: Vec<f64>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -153,6 +156,7 @@ async fn one(
         latency: started.elapsed(),
         ttft: None,
         completion_tokens: 0,
+        token_gaps_ms: Vec::new(),
     };
     let mut response = match client.post(url).json(body).send().await {
         Ok(r) => r,
@@ -164,6 +168,8 @@ async fn one(
     }
     let mut text = String::new();
     let mut ttft = None;
+    let mut token_gaps_ms = Vec::new();
+    let (mut seen, mut last_token_at) = (0usize, None::<Instant>);
     let first_token_marker = match route {
         Route::Plan => "event: token",
         Route::Chat => "\"delta\":{\"content\"",
@@ -175,6 +181,19 @@ async fn one(
                 if stream && ttft.is_none() && text.contains(first_token_marker) {
                     ttft = Some(started.elapsed());
                 }
+                if stream {
+                    let now = Instant::now();
+                    let count = text.matches(first_token_marker).count();
+                    let new = count - seen;
+                    if new > 0 {
+                        if let Some(last) = last_token_at {
+                            let gap = (now - last).as_secs_f64() * 1e3 / new as f64;
+                            token_gaps_ms.extend(std::iter::repeat_n(gap, new));
+                        }
+                        last_token_at = Some(now);
+                        seen = count;
+                    }
+                }
             }
             Ok(None) => break,
             Err(_) => return failed(0),
@@ -185,6 +204,7 @@ async fn one(
         latency: started.elapsed(),
         ttft,
         completion_tokens: completion_tokens(&text),
+        token_gaps_ms,
     }
 }
 
@@ -240,6 +260,7 @@ fn summarise(args: &Args, samples: &[Sample], wall: Duration) -> Value {
         "tokens_per_s": tokens as f64 / wall_s,
         "latency_ms": distribution(ok.iter().map(|s| s.latency.as_secs_f64() * 1e3).collect()),
         "ttft_ms": distribution(ok.iter().filter_map(|s| s.ttft).map(|t| t.as_secs_f64() * 1e3).collect()),
+        "inter_token_ms": distribution(ok.iter().flat_map(|s| s.token_gaps_ms.iter().copied()).collect()),
     })
 }
 
@@ -263,7 +284,7 @@ fn print_summary(s: &Value) {
         s["tokens_per_s"].as_f64().unwrap_or(0.0),
         s["completion_tokens"]
     );
-    for key in ["latency_ms", "ttft_ms"] {
+    for key in ["latency_ms", "ttft_ms", "inter_token_ms"] {
         let d = &s[key];
         println!(
             "{key}: p50 {:.1}  p90 {:.1}  p99 {:.1}  max {:.1}",

@@ -173,6 +173,7 @@ impl Pipeline {
             plan_frame: Default::default(),
             plan_checks: Default::default(),
             prefix_cache: Default::default(),
+            encoder_cache: Default::default(),
             grammar: Default::default(),
         })
     }

@@ -61,6 +61,8 @@ pub struct Pipeline {
     pub plan_checks: crate::plan::kinematics::PlanCheckConfig,
     /// KV of prompt prefixes shared by requests (system prompt, a repeated camera frame).
     pub prefix_cache: prefix_cache::PrefixCache,
+    /// The towers' outputs for recent media (a camera frame sent again skips the vision encoder).
+    pub encoder_cache: prefix_cache::EncoderCache,
     grammar: std::sync::OnceLock<Result<CompiledGrammar, String>>,
 }
 
@@ -134,6 +136,7 @@ impl Pipeline {
             plan_frame: Default::default(),
             plan_checks: Default::default(),
             prefix_cache: Default::default(),
+            encoder_cache: Default::default(),
             grammar: Default::default(),
         })
     }
@@ -170,6 +173,7 @@ impl Pipeline {
                 prompt_ids,
                 &self.tokenizer.special,
                 &media::PreparedMedia::default(),
+                &prefix_cache::MediaDigests::default(),
             ),
             (start, timings),
             dump.as_deref_mut(),

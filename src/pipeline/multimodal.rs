@@ -8,7 +8,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 
 use super::media::{prepare, PreparedMedia};
-use super::prefix_cache::prefix_cuts;
+use super::prefix_cache::{combined, prefix_cuts, MediaDigests};
 use super::request::{Conversation, RequestOptions};
 use super::{GenerateOutput, Pipeline, PipelineError, Timings};
 use crate::dump::Dump;
@@ -102,7 +102,8 @@ impl Pipeline {
         if let Some(dump) = dump.as_deref_mut() {
             record_media(dump, &media)?;
         }
-        let embeddings = self.encode(&media, &mut timings, dump)?;
+        let digests = MediaDigests::of(&media);
+        let embeddings = self.encode(&media, &digests, &mut timings, dump)?;
         let embeds = self.fuse(&ids, &embeddings)?;
         let video_grids: Vec<[usize; 3]> =
             media.videos.iter().map(|v| v.input.grid_thw[0]).collect();
@@ -125,7 +126,7 @@ impl Pipeline {
             },
         )?;
         let cuts = if self.prefix_cache.is_enabled() {
-            prefix_cuts(&ids, &self.tokenizer.special, &media)
+            prefix_cuts(&ids, &self.tokenizer.special, &media, &digests)
         } else {
             Vec::new()
         };
@@ -140,9 +141,11 @@ impl Pipeline {
         })
     }
 
+    /// The towers over the prompt's media; an input seen recently is taken from the encoder cache.
     pub(crate) fn encode(
         &self,
         media: &PreparedMedia,
+        digests: &MediaDigests,
         timings: &mut Timings,
         dump: Option<&mut Dump>,
     ) -> Result<Embeddings, PipelineError> {
@@ -151,20 +154,30 @@ impl Pipeline {
         let audio = if media.audios.is_empty() {
             None
         } else {
-            let features = media
-                .audios
-                .iter()
-                .map(|f| f.to_tensor(device))
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            let outs = self.thinker.audio.forward_batch(&features)?;
-            Some(Tensor::cat(&outs, 0)?)
+            Some(
+                self.encoder_cache
+                    .get_or_compute(combined(&digests.audios), || {
+                        let features = media
+                            .audios
+                            .iter()
+                            .map(|f| f.to_tensor(device))
+                            .collect::<candle_core::Result<Vec<_>>>()?;
+                        let outs = self.thinker.audio.forward_batch(&features)?;
+                        Ok::<_, PipelineError>(Tensor::cat(&outs, 0)?)
+                    })?,
+            )
         };
         timings.audio_encoder_ms = ms(t);
         let t = Instant::now();
         let image = match &media.images {
-            Some(images) => Some(self.thinker.vision.forward(
-                &images.to_tensor(device)?.to_dtype(self.dtype)?,
-                &images.grid_thw,
+            Some(images) => Some(self.encoder_cache.get_or_compute(
+                combined(&digests.images),
+                || {
+                    Ok::<_, PipelineError>(self.thinker.vision.forward(
+                        &images.to_tensor(device)?.to_dtype(self.dtype)?,
+                        &images.grid_thw,
+                    )?)
+                },
             )?),
             None => None,
         };

@@ -8,6 +8,9 @@
 //! alone do not say what they stand for. Entries are bounded in bytes and evicted least recently
 //! used first. Prompts with audio interleaved in video are not cached (their placeholders are not one
 //! run per item).
+//!
+//! Beside it, [`EncoderCache`] keeps the towers' outputs for the last media inputs (a camera frame
+//! sent again skips the vision encoder, whatever the text around it), keyed by the same digests.
 
 use std::collections::HashMap;
 use std::hash::{DefaultHasher, Hash, Hasher};
@@ -154,13 +157,75 @@ impl PrefixCache {
     }
 }
 
+/// The towers' outputs for recent media inputs: one entry per tower call (all images of a prompt go
+/// through the vision tower together), keyed by the digests of what went in. Same inputs, same
+/// outputs: a hit is exactly what the tower would compute.
+pub struct EncoderCache {
+    capacity: usize,
+    inner: Mutex<Vec<(u64, candle_core::Tensor)>>,
+}
+
+/// Tower calls remembered (most recent first): a few camera frames and commands.
+pub const ENCODER_CACHE_ENTRIES: usize = 16;
+
+impl Default for EncoderCache {
+    fn default() -> Self {
+        Self::new(ENCODER_CACHE_ENTRIES)
+    }
+}
+
+impl EncoderCache {
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            capacity,
+            inner: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// The cached output for `key`, or `compute`'s (then cached).
+    pub fn get_or_compute<E>(
+        &self,
+        key: u64,
+        compute: impl FnOnce() -> Result<candle_core::Tensor, E>,
+    ) -> Result<candle_core::Tensor, E> {
+        if self.capacity == 0 {
+            return compute();
+        }
+        if let Ok(mut entries) = self.inner.lock() {
+            if let Some(pos) = entries.iter().position(|(k, _)| *k == key) {
+                let entry = entries.remove(pos);
+                let tensor = entry.1.clone();
+                entries.insert(0, entry);
+                return Ok(tensor);
+            }
+        }
+        let tensor = compute()?;
+        if let Ok(mut entries) = self.inner.lock() {
+            entries.insert(0, (key, tensor.clone()));
+            entries.truncate(self.capacity);
+        }
+        Ok(tensor)
+    }
+}
+
+/// One key for several digests (one tower call over several items).
+pub fn combined(digests: &[u64]) -> u64 {
+    let mut h = DefaultHasher::new();
+    digests.hash(&mut h);
+    h.finish()
+}
+
 /// The cuts of a prompt, shortest first: every message and media boundary strictly inside it (at least one token
 /// is left to prefill, for the first logits). None when audio is interleaved in video.
-pub fn prefix_cuts(ids: &[u32], special: &SpecialTokens, media: &PreparedMedia) -> Vec<PrefixKey> {
+pub fn prefix_cuts(
+    ids: &[u32],
+    special: &SpecialTokens,
+    media: &PreparedMedia,
+    digests: &MediaDigests,
+) -> Vec<PrefixKey> {
     if media.use_audio_in_video {
         return Vec::new();
     }
-    let digests = MediaDigests::of(media);
     let (mut images, mut audios, mut videos) = (
         digests.images.iter(),
         digests.audios.iter(),
@@ -207,14 +272,15 @@ pub fn prefix_cuts(ids: &[u32], special: &SpecialTokens, media: &PreparedMedia) 
 }
 
 /// One digest per media item, in order of appearance per kind.
-struct MediaDigests {
-    images: Vec<u64>,
-    audios: Vec<u64>,
-    videos: Vec<u64>,
+#[derive(Debug, Clone, Default)]
+pub struct MediaDigests {
+    pub images: Vec<u64>,
+    pub audios: Vec<u64>,
+    pub videos: Vec<u64>,
 }
 
 impl MediaDigests {
-    fn of(media: &PreparedMedia) -> Self {
+    pub fn of(media: &PreparedMedia) -> Self {
         let mut images = Vec::new();
         if let Some(input) = &media.images {
             let mut row = 0;
@@ -301,14 +367,15 @@ mod tests {
     #[test]
     fn cuts_at_message_and_media_boundaries_keyed_by_content() {
         let s = special();
-        let a = prefix_cuts(&IDS, &s, &media(0.5, 0.1));
+        let cuts = |m: &PreparedMedia| prefix_cuts(&IDS, &s, m, &MediaDigests::of(m));
+        let a = cuts(&media(0.5, 0.1));
         assert_eq!(a.iter().map(|c| c.len).collect::<Vec<_>>(), vec![3, 7, 11]);
         // Same text, other image: only the cut before the image is shared.
-        let b = prefix_cuts(&IDS, &s, &media(0.6, 0.1));
+        let b = cuts(&media(0.6, 0.1));
         assert_eq!(a[0], b[0]);
         assert_ne!(a[1], b[1]);
         // Same image, other audio: shared up to the end of the image.
-        let c = prefix_cuts(&IDS, &s, &media(0.5, 0.2));
+        let c = cuts(&media(0.5, 0.2));
         assert_eq!(&a[..2], &c[..2]);
         assert_ne!(a[2], c[2]);
     }
@@ -321,7 +388,8 @@ mod tests {
         let t = Tensor::zeros((1, 1, 12, 4), candle_core::DType::F32, &Device::Cpu)?;
         kv.append(0, &t, &t)?;
         kv.commit(12);
-        let cuts = prefix_cuts(&IDS, &special(), &media(0.5, 0.1));
+        let m = media(0.5, 0.1);
+        let cuts = prefix_cuts(&IDS, &special(), &m, &MediaDigests::of(&m));
         // Room for the two longer prefixes only (7 + 11 tokens × 2 tensors × 4 floats × 4 bytes):
         // the shortest, least recently used, is evicted.
         let cache = PrefixCache::new((7 + 11) * 32);
@@ -337,6 +405,26 @@ mod tests {
         let off = PrefixCache::new(0);
         off.insert(&kv, &cuts);
         assert!(off.lookup(&cuts).is_none());
+        Ok(())
+    }
+
+    #[test]
+    fn encoder_outputs_are_reused_by_key() -> candle_core::Result<()> {
+        use candle_core::{Device, Tensor};
+        let cache = EncoderCache::new(2);
+        let mut calls = 0;
+        let mut get = |key: u64| {
+            cache.get_or_compute(key, || {
+                calls += 1;
+                Tensor::new(&[key as f32], &Device::Cpu)
+            })
+        };
+        assert_eq!(get(1)?.to_vec1::<f32>()?, [1.0]);
+        assert_eq!(get(1)?.to_vec1::<f32>()?, [1.0]);
+        get(2)?;
+        get(3)?; // evicts 1, the least recently used
+        get(1)?;
+        assert_eq!(calls, 4);
         Ok(())
     }
 }

@@ -544,7 +544,12 @@ fn build_prefix(
         })?;
     let audio_start = positions.t[at];
     timings.preprocess_ms = ms(t);
-    let embeddings = p.encode(&media, timings, None)?;
+    let embeddings = p.encode(
+        &media,
+        &super::prefix_cache::MediaDigests::of(&media),
+        timings,
+        None,
+    )?;
     let prefix_ids = ids[..at].to_vec();
     let embeds = p.fuse(&prefix_ids, &embeddings)?;
     Ok((
