@@ -444,6 +444,7 @@ components:
         audio_encoder_ms: { type: number, minimum: 0 }
         vision_encoder_ms: { type: number, minimum: 0 }
         prefill_ms: { type: number, minimum: 0 }
+        prefix_cached_tokens: { type: integer, minimum: 0, description: Prompt tokens restored from the prefix cache instead of prefilled. }
         ttft_ms: { type: number, minimum: 0 }
         decode_tokens_per_s: { type: number, minimum: 0 }
         total_ms: { type: number, minimum: 0 }
