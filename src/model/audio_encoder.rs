@@ -302,12 +302,12 @@ fn validate(cfg: &AudioConfig) -> Result<(), AudioEncoderError> {
     Ok(())
 }
 
+/// The same parser as the text and vision towers' (and the config check's), so that the tower never
+/// runs a name the config check refused (candle's serde names took `swiglu`, `hardswish`, …).
 fn parse_activation(name: &str) -> Result<Activation, AudioEncoderError> {
-    serde_json::from_value(serde_json::Value::String(name.into())).map_err(|_| {
-        AudioEncoderError::Config {
-            field: "activation_function",
-            message: format!("{name:?} is not supported (expected gelu, gelu_new, relu, silu, …)"),
-        }
+    crate::config::parse_activation(name).map_err(|message| AudioEncoderError::Config {
+        field: "activation_function",
+        message,
     })
 }
 

@@ -258,6 +258,46 @@ fn bad_inputs_and_configs_are_named() {
     assert!(err.contains("snake"), "{err}");
 }
 
+/// Issue 13: the tower's parser took candle's serde names (`swiglu`, `hardswish`, `newgelu`, …) that
+/// the config check refuses, so a config built past that check failed only at the first forward.
+#[test]
+fn the_tower_accepts_exactly_the_names_the_config_check_accepts() {
+    let vb = VarBuilder::zeros(DType::F32, &Device::Cpu);
+    for name in [
+        "swiglu",
+        "hardswish",
+        "hardsigmoid",
+        "newgelu",
+        "gelupytorchtanh",
+    ] {
+        assert!(crate::config::parse_activation(name).is_err(), "{name}");
+        let cfg = AudioConfig {
+            activation_function: name.into(),
+            ..tiny_cfg(4)
+        };
+        let err = AudioEncoder::new(&cfg, vb.clone())
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_else(|| panic!("{name:?} must be refused when the tower is built"));
+        assert!(
+            err.contains("audio_config.activation_function") && err.contains(name),
+            "{err}"
+        );
+    }
+    // The names both accept mean the same function: "gelu" is the exact erf form (transformers'
+    // ACT2FN["gelu"] = GELUActivation), the tanh forms are the tanh approximation.
+    for (name, expected) in [
+        ("gelu", Activation::Gelu),
+        ("gelu_new", Activation::NewGelu),
+        ("gelu_pytorch_tanh", Activation::NewGelu),
+        ("relu", Activation::Relu),
+        ("silu", Activation::Silu),
+    ] {
+        assert_eq!(parse_activation(name).ok(), Some(expected), "{name}");
+        assert_eq!(crate::config::parse_activation(name).ok(), Some(expected));
+    }
+}
+
 #[test]
 fn missing_weights_name_the_tensor() {
     let map = VarMap::new();
