@@ -16,16 +16,11 @@ use tokio::net::TcpStream;
 
 #[path = "support/mid.rs"]
 mod mid;
+#[path = "support/rss.rs"]
+mod rss;
 
 fn rss_bytes() -> u64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse::<u64>().ok())
-        .unwrap_or(0)
-        * 1024
+    rss::rss_of("/proc/self/status")
 }
 
 /// Some ordinary words, so that the real tokenizer sees text (≈ 4–5 bytes a token).
@@ -104,7 +99,6 @@ fn main() {
         // Watchers: /health latency and RSS, until told to stop.
         let done = Arc::new(AtomicBool::new(false));
         let worst_health_us = Arc::new(AtomicU64::new(0));
-        let peak_rss = Arc::new(AtomicU64::new(baseline));
         let health = {
             let (done, worst, url) = (done.clone(), worst_health_us.clone(), format!("{base}/health"));
             tokio::spawn(async move {
@@ -121,15 +115,7 @@ fn main() {
                 polls
             })
         };
-        let rss = {
-            let (done, peak) = (done.clone(), peak_rss.clone());
-            tokio::spawn(async move {
-                while !done.load(Ordering::Relaxed) {
-                    peak.fetch_max(rss_bytes(), Ordering::Relaxed);
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                }
-            })
-        };
+        let rss = rss::PeakSampler::start("/proc/self/status".into(), Duration::from_millis(50));
 
         let client = reqwest::Client::new();
         let plan = format!("{base}/v1/plan");
@@ -192,7 +178,7 @@ fn main() {
         }
         done.store(true, Ordering::Relaxed);
         let polls = health.await.unwrap_or(0);
-        let _ = rss.await;
+        let peak_rss = rss.stop().await;
         let worst = worst_health_us.load(Ordering::Relaxed);
         let worst = if worst == u64::MAX {
             "a poll failed".to_string()
@@ -203,7 +189,7 @@ fn main() {
         println!(
             "RSS: start {:.2} GB, peak {:.2} GB, end {:.2} GB",
             baseline as f64 / 1e9,
-            peak_rss.load(Ordering::Relaxed) as f64 / 1e9,
+            peak_rss as f64 / 1e9,
             rss_bytes() as f64 / 1e9
         );
         let _ = stop_tx.send(());

@@ -131,3 +131,28 @@ fn corrupt_safetensors() {
     let msg = load_err(dir.path());
     assert!(msg.contains("model.safetensors"), "{msg}");
 }
+
+/// Issue 13: `Pipeline::load` turned `Thinker::new`'s error into a string (`PipelineError::Weights`),
+/// dropping its source; it is `PipelineError::Model` now, with the `ThinkerError` as its source.
+#[test]
+fn a_model_build_error_keeps_its_source() {
+    use echovla::model::thinker::ThinkerError;
+    use echovla::pipeline::PipelineError;
+    let dir = copy_thinker(|t| {
+        let w = t["model.layers.0.mlp.down_proj.weight"].clone();
+        let (o, i) = w.dims2().unwrap();
+        t.insert(
+            "model.layers.0.mlp.down_proj.weight".into(),
+            Tensor::zeros((o + 1, i), DType::F32, &Device::Cpu).unwrap(),
+        );
+    });
+    match Pipeline::load(dir.path().to_str().unwrap(), &Device::Cpu, &LoadOptions::default()) {
+        Err(e @ PipelineError::Model(_)) => {
+            let source = std::error::Error::source(&e).expect("the model error is the source");
+            assert!(source.downcast_ref::<ThinkerError>().is_some(), "{source}");
+            assert!(e.to_string().contains("down_proj"), "{e}");
+        }
+        Err(other) => panic!("a model build error, not {other:?}"),
+        Ok(_) => panic!("a wrong shape must fail the load"),
+    }
+}

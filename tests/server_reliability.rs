@@ -3,6 +3,8 @@
 //! optional API key and CORS, an overload at concurrency 64 against a queue of 16, and a shutdown
 //! that closes WebSocket sessions with 1001.
 
+#[path = "../benches/support/overload.rs"]
+mod overload;
 mod server_support;
 mod ws_support;
 
@@ -11,10 +13,12 @@ use std::time::{Duration, Instant};
 
 use echovla::engine::EngineConfig;
 use echovla::server::ws::close;
-use echovla::server::{ApiKey, ServerConfig};
+use echovla::server::{ApiKey, Limits, ServerConfig};
 use reqwest::multipart::Form;
 use serde_json::{json, Value};
-use server_support::{checked_json, metric, wait_metric, wav_bytes, Scripted, Spec, TestServer};
+use server_support::{
+    checked_json, load_tiny_omni, metric, wait_metric, wav_bytes, Scripted, Spec, TestServer,
+};
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use ws_support::{fixture, Client, Ended, WsSpec, IMAGE, SHORT};
 
@@ -232,94 +236,242 @@ async fn cors_is_off_and_no_key_is_needed_by_default() {
     server.stop().await;
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn an_overload_is_answered_200_or_429_503_with_retry_after() {
-    const REQUESTS: usize = 100;
-    const CONCURRENCY: usize = 64;
-    let config = ServerConfig {
+const GONE: &str = r#"echovla_cancellations_total{reason="client_gone"}"#;
+
+fn queue_of_16() -> ServerConfig {
+    ServerConfig {
         engine: EngineConfig {
             queue_capacity: 16,
             ..EngineConfig::default()
         },
         ..ServerConfig::default()
-    };
-    // 20 tokens at 2 ms: ~40 ms a request, so 64 at once overflow a queue of 16.
-    let server = TestServer::start(config, scripted(20, Duration::from_millis(2))).await;
-    server.wait_ready().await;
-    let client = reqwest::Client::builder()
-        .timeout(Duration::from_secs(60))
-        .build()
-        .expect("client");
-    let gate = Arc::new(tokio::sync::Semaphore::new(CONCURRENCY));
-    let started = Instant::now();
-    let mut tasks = Vec::new();
-    for i in 0..REQUESTS {
-        let (client, gate, url) = (client.clone(), gate.clone(), server.url("/v1/plan"));
-        tasks.push(tokio::spawn(async move {
-            let _permit = gate
-                .acquire_owned()
-                .await
-                .expect("the semaphore stays open");
-            let stream = i % 2 == 0;
-            let url = if stream {
-                format!("{url}?stream=true")
-            } else {
-                url
-            };
-            let r = client
-                .post(url)
-                .json(&json!({"prompt": "go", "options": {"max_new_tokens": 20}}))
-                .send()
-                .await
-                .map_err(|e| format!("request {i}: {e}"))?;
-            let status = r.status().as_u16();
-            let retry_after = r.headers().get("retry-after").cloned();
-            let body = r
-                .text()
-                .await
-                .map_err(|e| format!("request {i} body: {e}"))?;
-            Ok::<_, String>((status, retry_after, stream, body))
-        }));
     }
-    let (mut ok, mut refused) = (0, 0);
-    for t in tasks {
-        let (status, retry_after, stream, body) = t
-            .await
-            .expect("the task did not panic")
-            .unwrap_or_else(|e| panic!("no request hangs or fails at the transport: {e}"));
-        match status {
-            200 => {
-                ok += 1;
-                // A streamed 200 must end in its plan, not an error event.
-                if stream {
-                    assert!(body.contains("event: plan"), "{body}");
-                }
-            }
-            429 | 503 => {
-                refused += 1;
-                let s: u64 = retry_after
-                    .and_then(|v| v.to_str().ok()?.parse().ok())
-                    .unwrap_or(0);
-                assert!(s >= 1, "{status} without a Retry-After: {body}");
-            }
-            other => panic!("status {other}: {body}"),
-        }
+}
+
+/// 100 requests at concurrency 64 (half streamed), every one with a 60 s client timeout.
+fn overload_of_100(body: Value, disconnect_every: Option<usize>) -> overload::Load {
+    overload::Load {
+        requests: 100,
+        concurrency: 64,
+        stream_every: 2,
+        disconnect_every,
+        body,
+        client_timeout: Duration::from_secs(60),
     }
-    eprintln!(
-        "overload: {ok} × 200, {refused} × 429/503 in {:?}",
-        started.elapsed()
-    );
-    assert_eq!(ok + refused, REQUESTS);
-    // At least a full queue is served (the running one too, once the worker has taken it).
-    assert!(ok >= 16, "a full queue is served: {ok}");
-    assert!(refused >= 1, "64 at once overflow a queue of 16");
-    // Nothing is left behind.
+}
+
+/// What every overload must leave behind: nothing queued or running, and a normal answer.
+async fn assert_recovered(server: &TestServer) {
     let text = server.metrics().await;
     assert_eq!(metric(&text, "echovla_queue_depth"), 0.0, "{text}");
     assert_eq!(
-        wait_metric_at_most(&server, "echovla_in_flight", 0.0).await,
+        wait_metric_at_most(server, "echovla_in_flight", 0.0).await,
         0.0
     );
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/plan"))
+        .json(&json!({"prompt": "turn left", "options": {"max_new_tokens": 4}}))
+        .send()
+        .await
+        .expect("the server still answers");
+    let (status, body) = checked_json(&Spec::load(), "/v1/plan", "post", r).await;
+    assert_eq!(status, 200, "after the overload: {body}");
+    assert!(body["plan"].is_object(), "{body}");
+}
+
+fn assert_only_ok_or_refused(tally: &overload::Tally) {
+    assert!(
+        tally.wrong.is_empty(),
+        "only 200 or 429/503 with Retry-After, none hung:\n{}",
+        tally.wrong.join("\n")
+    );
+    // At least a full queue is served (the running one too, once the worker has taken it).
+    assert!(tally.ok + tally.disconnected >= 16, "{tally:?}");
+    assert!(tally.refused >= 1, "64 at once overflow a queue of 16: {tally:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_overload_is_answered_200_or_429_503_with_retry_after() {
+    // 20 tokens at 2 ms: ~40 ms a request, so 64 at once overflow a queue of 16.
+    let server = TestServer::start(queue_of_16(), scripted(20, Duration::from_millis(2))).await;
+    server.wait_ready().await;
+    let started = Instant::now();
+    let load = overload_of_100(json!({"prompt": "go", "options": {"max_new_tokens": 20}}), None);
+    let tally = overload::tally(&overload::run(&server.base, &load).await);
+    eprintln!("overload (scripted): {tally:?} in {:?}", started.elapsed());
+    assert_only_ok_or_refused(&tally);
+    assert_eq!(tally.ok + tally.refused, 100);
+    assert_recovered(&server).await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_overload_of_the_tiny_model_is_answered_and_the_server_recovers() {
+    let server = TestServer::start(queue_of_16(), load_tiny_omni).await;
+    server.wait_ready().await;
+    let started = Instant::now();
+    let body = json!({"prompt": "go", "options": {"max_new_tokens": 24, "ignore_eos": true}});
+    let tally = overload::tally(&overload::run(&server.base, &overload_of_100(body, None)).await);
+    eprintln!("overload (tiny model): {tally:?} in {:?}", started.elapsed());
+    assert_only_ok_or_refused(&tally);
+    assert_eq!(tally.ok + tally.refused, 100);
+    assert_recovered(&server).await;
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn clients_gone_mid_stream_under_overload_are_cancelled_and_nothing_else_is_lost() {
+    // 50 tokens at 4 ms: a client gone after its first token leaves ~200 ms of work to cancel.
+    let server = TestServer::start(queue_of_16(), scripted(50, Duration::from_millis(4))).await;
+    server.wait_ready().await;
+    let body = json!({"prompt": "go", "options": {"max_new_tokens": 50}});
+    // Every 5th request (20 %) is streamed and dropped after its first token.
+    let outcomes = overload::run(&server.base, &overload_of_100(body, Some(5))).await;
+    let tally = overload::tally(&outcomes);
+    eprintln!("overload with disconnects: {tally:?}");
+    assert_only_ok_or_refused(&tally);
+    assert_eq!(tally.ok + tally.refused + tally.disconnected, 100);
+    assert!(tally.disconnected >= 1, "some were admitted: {tally:?}");
+    // Each one's work is stopped and counted, and only theirs.
+    let gone = wait_metric(&server, GONE, tally.disconnected as f64).await;
+    assert_eq!(gone, tally.disconnected as f64, "{tally:?}");
+    let text = server.metrics().await;
+    assert_eq!(
+        metric(&text, r#"echovla_jobs_total{outcome="ok"}"#),
+        tally.ok as f64,
+        "every admitted request that was not dropped completed: {text}"
+    );
+    assert_recovered(&server).await;
+    server.stop().await;
+}
+
+/// Issue 13: the pipeline kept its own `MediaLimits::default()` (120 s of audio) that `serve`'s flags
+/// never reached, so `--max-audio-s 300` was silently capped at 120 s on the model thread. The
+/// served limit is now the one the pipeline applies, in both directions.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_served_audio_limit_is_the_one_the_model_thread_applies() {
+    use base64::Engine as _;
+    let b64 = |b: &[u8]| base64::engine::general_purpose::STANDARD.encode(b);
+    let config = ServerConfig {
+        limits: Limits {
+            max_audio_s: 300.0,
+            ..Limits::default()
+        },
+        ..ServerConfig::default()
+    };
+    let server = TestServer::tiny(config).await;
+    let spec = Spec::load();
+    let client = reqwest::Client::new();
+    let camera = b64(&fixture(IMAGE));
+    for (duration_s, want) in [(130.0, 200), (310.0, 413)] {
+        let body = json!({"audio": b64(&wav_bytes(duration_s, 16_000)), "image": camera,
+                          "options": {"max_new_tokens": 2}});
+        let r = client
+            .post(server.url("/v1/plan"))
+            .json(&body)
+            .send()
+            .await
+            .expect("POST");
+        let (status, answer) = checked_json(&spec, "/v1/plan", "post", r).await;
+        assert_eq!(status, want, "{duration_s} s of audio: {answer}");
+        if want == 413 {
+            assert!(message(&answer).contains("max_audio_s"), "{answer}");
+        }
+    }
+    server.stop().await;
+}
+
+/// Loads the tiny model from a copy, then deletes the copy before any request: the weights are read
+/// into memory at load (no mapping of the files is kept) and nothing reads the directory again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_checkpoint_directory_vanishing_after_load_harms_no_request() {
+    let tmp = tempfile::tempdir().expect("a temp dir");
+    let dir = tmp.path().join("tiny-omni");
+    std::fs::create_dir(&dir).expect("mkdir");
+    for entry in std::fs::read_dir(server_support::tiny_omni_dir()).expect("the fixture") {
+        let entry = entry.expect("a fixture entry");
+        std::fs::copy(entry.path(), dir.join(entry.file_name())).expect("copy");
+    }
+    let model = dir.to_string_lossy().to_string();
+    let load = move || {
+        let pipeline = echovla::pipeline::Pipeline::load(
+            &model,
+            &candle_core::Device::Cpu,
+            &Default::default(),
+        )
+        .map_err(|e| e.to_string())?;
+        echovla::engine::PipelineBackend::new(pipeline).map_err(|e| e.to_string())
+    };
+    let server = TestServer::start(ServerConfig::default(), load).await;
+    server.wait_ready().await;
+    tmp.close().expect("the checkpoint directory is removed");
+    assert!(!dir.exists());
+    #[cfg(target_os = "linux")]
+    {
+        let maps = std::fs::read_to_string("/proc/self/maps").expect("/proc/self/maps");
+        let dir = dir.to_string_lossy();
+        assert!(
+            !maps.lines().any(|l| l.contains(dir.as_ref())),
+            "no mapping of the checkpoint's files outlives the load:\n{maps}"
+        );
+    }
+    // Every tower and every request path: text plan, speech + camera plan, streamed plan, chat
+    // with an image, the model list, a WebSocket session.
+    use base64::Engine as _;
+    let b64 = |b: &[u8]| base64::engine::general_purpose::STANDARD.encode(b);
+    let spec = Spec::load();
+    let client = reqwest::Client::new();
+    let plans = [
+        json!({"prompt": "turn left", "options": {"max_new_tokens": 4}}),
+        json!({"audio": b64(&fixture(SHORT)), "image": b64(&fixture(IMAGE)),
+               "options": {"max_new_tokens": 4}}),
+    ];
+    for body in plans {
+        let r = client
+            .post(server.url("/v1/plan"))
+            .json(&body)
+            .send()
+            .await
+            .expect("POST");
+        let (status, answer) = checked_json(&spec, "/v1/plan", "post", r).await;
+        assert_eq!(status, 200, "{answer}");
+    }
+    let r = client
+        .post(server.url("/v1/plan?stream=true"))
+        .json(&json!({"prompt": "stop", "options": {"max_new_tokens": 4}}))
+        .send()
+        .await
+        .expect("POST");
+    assert_eq!(r.status(), 200);
+    let text = r.text().await.expect("the stream");
+    assert!(text.contains("event: plan"), "{text}");
+    let image = format!("data:image/png;base64,{}", b64(&fixture(IMAGE)));
+    let chat = json!({"model": "tiny-omni", "messages": [{"role": "user", "content": [
+        {"type": "text", "text": "what is ahead?"},
+        {"type": "image_url", "image_url": {"url": image}}]}], "max_tokens": 4});
+    let r = client
+        .post(server.url("/v1/chat/completions"))
+        .json(&chat)
+        .send()
+        .await
+        .expect("POST");
+    let (status, answer) = checked_json(&spec, "/v1/chat/completions", "post", r).await;
+    assert_eq!(status, 200, "{answer}");
+    let r = client.get(server.url("/v1/models")).send().await.expect("GET");
+    assert_eq!(r.status(), 200);
+    let (mut ws, _) = Client::open(&server.base, Arc::new(WsSpec::load())).await;
+    ws.frame(fixture(IMAGE), 0.0).await;
+    ws.command(
+        "after",
+        json!({"audio_format": "wav", "options": {"max_new_tokens": 4}}),
+        &fixture(SHORT),
+        4096,
+        Duration::ZERO,
+    )
+    .await;
+    let (_, end) = ws.result_of("after").await;
+    assert_eq!(end["type"], "plan", "{end}");
+    ws.close().await;
     server.stop().await;
 }
 

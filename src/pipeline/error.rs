@@ -8,7 +8,6 @@ use crate::weights::WeightsError;
 pub enum PipelineError {
     #[error(transparent)]
     Load(#[from] WeightsError),
-    /// Kept for `Pipeline::load` until it moves to [`PipelineError::Model`] (which keeps the source).
     /// Building the model from its weights (a missing tensor, a shape).
     #[error("loading weights: {0}")]
     Model(#[from] crate::model::thinker::ThinkerError),
