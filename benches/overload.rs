@@ -7,6 +7,9 @@
 //! status other than 200 / 429 / 503-with-Retry-After, a hung or failed request, a dropped client's
 //! work not counted as `client_gone`, a finished job missing, RSS after > baseline + 10 %.
 //!
+//! Then the same two with clients that honour `Retry-After` (sleep, send again) until served: all
+//! 1000 must end in 200 (or their planned disconnect).
+//!
 //! `cargo bench --bench overload` (`OVERLOAD_REQUESTS=200` for a shorter run); results in
 //! `docs/reliability.md`.
 
@@ -28,6 +31,8 @@ const JOBS_OK: &str = r#"echovla_jobs_total{outcome="ok"}"#;
 struct Run {
     name: &'static str,
     disconnect_every: Option<usize>,
+    /// Times a refused client retries after `Retry-After` (0: it takes the refusal).
+    retries: usize,
 }
 
 fn mb(bytes: u64) -> f64 {
@@ -61,7 +66,10 @@ fn main() {
 }
 
 async fn bench(requests: usize) -> Vec<String> {
-    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/models/tiny-omni");
+    let model = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/models/tiny-omni"
+    );
     let args = ["--model", model, "--queue-capacity", "16"];
     let server = match ServeProcess::start(&args, Duration::from_secs(120)).await {
         Ok(s) => s,
@@ -69,34 +77,50 @@ async fn bench(requests: usize) -> Vec<String> {
     };
     let body = json!({"prompt": "turn left at the junction",
                       "options": {"max_new_tokens": 24, "ignore_eos": true}});
-    // Warm-up: first-use allocations (thread pools, caches) belong to the baseline.
+    let cold = server.rss_bytes();
+    // Warm-up at the same concurrency: first-use allocations (the runtime's and the allocator's
+    // per-thread arenas, 64 connections' buffers, the batch's KV caches) belong to the baseline.
     let warm = overload::Load {
-        requests: 32,
-        concurrency: 8,
+        requests: 200,
+        concurrency: 64,
         stream_every: 2,
         disconnect_every: None,
         body: body.clone(),
+        retries: 0,
         client_timeout: Duration::from_secs(120),
     };
     let _ = overload::run(&server.base, &warm).await;
     tokio::time::sleep(Duration::from_secs(2)).await;
     let baseline = server.rss_bytes();
     println!(
-        "echovla serve (pid {}) on tiny-omni, queue 16; baseline RSS {:.1} MB",
+        "echovla serve (pid {}) on tiny-omni, queue 16; RSS {:.1} MB when ready, baseline {:.1} MB after a warm-up of 200 at concurrency 64",
         server.pid(),
+        mb(cold),
         mb(baseline)
     );
-    println!("| run | requests @ concurrency | 200 | 429/503 + Retry-After | dropped mid-stream | wrong | jobs ok | client_gone | time | RSS baseline / peak / after |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("| run | requests @ concurrency | 200 | 429/503 + Retry-After | dropped mid-stream | refusals retried | wrong | jobs ok | client_gone | time | RSS baseline / peak / after |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let mut failures = Vec::new();
     for run in [
         Run {
             name: "overload",
             disconnect_every: None,
+            retries: 0,
         },
         Run {
             name: "overload, 20 % gone mid-stream",
             disconnect_every: Some(5),
+            retries: 0,
+        },
+        Run {
+            name: "overload, refused clients retry after Retry-After",
+            disconnect_every: None,
+            retries: 1000,
+        },
+        Run {
+            name: "the same, 20 % gone mid-stream",
+            disconnect_every: Some(5),
+            retries: 1000,
         },
     ] {
         let before = server.metrics().await;
@@ -110,6 +134,7 @@ async fn bench(requests: usize) -> Vec<String> {
             stream_every: 2,
             disconnect_every: run.disconnect_every,
             body: body.clone(),
+            retries: run.retries,
             client_timeout: Duration::from_secs(120),
         };
         let started = Instant::now();
@@ -130,11 +155,12 @@ async fn bench(requests: usize) -> Vec<String> {
         let peak = sampler.stop().await.max(after);
         let (jobs_ok, gone) = (delta(&after_metrics, JOBS_OK), delta(&after_metrics, GONE));
         println!(
-            "| {} | {requests} @ 64 | {} | {} | {} | {} | {jobs_ok} | {gone} | {:.1} s | {:.1} / {:.1} / {:.1} MB ({:+.1} %) |",
+            "| {} | {requests} @ 64 | {} | {} | {} | {} | {} | {jobs_ok} | {gone} | {:.1} s | {:.1} / {:.1} / {:.1} MB ({:+.1} %) |",
             run.name,
             tally.ok,
             tally.refused,
             tally.disconnected,
+            tally.retried,
             tally.wrong.len(),
             elapsed.as_secs_f64(),
             mb(baseline),
@@ -158,6 +184,12 @@ async fn bench(requests: usize) -> Vec<String> {
             failures.push(format!(
                 "{}: {} clients dropped mid-stream, {gone} counted client_gone",
                 run.name, tally.disconnected
+            ));
+        }
+        if run.retries > 0 && tally.ok + tally.disconnected != requests {
+            failures.push(format!(
+                "{}: clients that retry are all served in the end: {tally:?}",
+                run.name
             ));
         }
         if after as f64 > baseline as f64 * 1.10 {

@@ -271,7 +271,7 @@ components:
         temperature: { type: number, minimum: 0 }
         top_k: { type: integer, minimum: 1 }
         top_p: { type: number, exclusiveMinimum: 0, maximum: 1 }
-        repetition_penalty: { type: number, exclusiveMinimum: 0 }
+        repetition_penalty: { type: number, minimum: 1.0e-6, maximum: 1.0e6, description: '1 = none; > 1 discourages repeated tokens.' }
         seed: { type: integer, minimum: 0 }
         ignore_eos: { type: boolean }
         constrain_cot: { type: boolean, description: "Enforce the canonical chain-of-thought format (default: on for the demo model, off otherwise)." }
@@ -287,6 +287,7 @@ components:
       properties:
         image:
           type: string
+          minLength: 1
           contentMediaType: application/octet-stream
           description: A JPEG, PNG, WebP or BMP camera image.
         frame:
@@ -294,9 +295,11 @@ components:
           description: Camera frames, oldest first (instead of `image`); repeat the part.
           items:
             type: string
+            minLength: 1
             contentMediaType: application/octet-stream
         audio:
           type: string
+          minLength: 1
           contentMediaType: audio/wav
           description: The spoken command as a WAV file.
         prompt:
@@ -316,12 +319,14 @@ components:
       properties:
         image:
           type: string
+          minLength: 1
           description: Base64 (or a `data:` URL) of a JPEG, PNG, WebP or BMP image.
         frames:
           type: array
-          items: { type: string }
+          items: { type: string, minLength: 1 }
         audio:
           type: string
+          minLength: 1
           description: Base64 of a WAV file.
         prompt: { type: string }
         system: { type: string }
@@ -580,7 +585,7 @@ components:
         store: { type: [boolean, 'null'] }
         service_tier: { type: [string, 'null'] }
         top_k: { type: [integer, 'null'], minimum: 1 }
-        repetition_penalty: { type: [number, 'null'], exclusiveMinimum: 0 }
+        repetition_penalty: { type: [number, 'null'], minimum: 1.0e-6, maximum: 1.0e6 }
         ignore_eos: { type: [boolean, 'null'] }
         constrain_cot: { type: [boolean, 'null'] }
         ego:

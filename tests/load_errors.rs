@@ -146,7 +146,11 @@ fn a_model_build_error_keeps_its_source() {
             Tensor::zeros((o + 1, i), DType::F32, &Device::Cpu).unwrap(),
         );
     });
-    match Pipeline::load(dir.path().to_str().unwrap(), &Device::Cpu, &LoadOptions::default()) {
+    match Pipeline::load(
+        dir.path().to_str().unwrap(),
+        &Device::Cpu,
+        &LoadOptions::default(),
+    ) {
         Err(e @ PipelineError::Model(_)) => {
             let source = std::error::Error::source(&e).expect("the model error is the source");
             assert!(source.downcast_ref::<ThinkerError>().is_some(), "{source}");

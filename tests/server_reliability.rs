@@ -256,6 +256,7 @@ fn overload_of_100(body: Value, disconnect_every: Option<usize>) -> overload::Lo
         stream_every: 2,
         disconnect_every,
         body,
+        retries: 0,
         client_timeout: Duration::from_secs(60),
     }
 }
@@ -287,7 +288,10 @@ fn assert_only_ok_or_refused(tally: &overload::Tally) {
     );
     // At least a full queue is served (the running one too, once the worker has taken it).
     assert!(tally.ok + tally.disconnected >= 16, "{tally:?}");
-    assert!(tally.refused >= 1, "64 at once overflow a queue of 16: {tally:?}");
+    assert!(
+        tally.refused >= 1,
+        "64 at once overflow a queue of 16: {tally:?}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -296,7 +300,10 @@ async fn an_overload_is_answered_200_or_429_503_with_retry_after() {
     let server = TestServer::start(queue_of_16(), scripted(20, Duration::from_millis(2))).await;
     server.wait_ready().await;
     let started = Instant::now();
-    let load = overload_of_100(json!({"prompt": "go", "options": {"max_new_tokens": 20}}), None);
+    let load = overload_of_100(
+        json!({"prompt": "go", "options": {"max_new_tokens": 20}}),
+        None,
+    );
     let tally = overload::tally(&overload::run(&server.base, &load).await);
     eprintln!("overload (scripted): {tally:?} in {:?}", started.elapsed());
     assert_only_ok_or_refused(&tally);
@@ -312,7 +319,10 @@ async fn an_overload_of_the_tiny_model_is_answered_and_the_server_recovers() {
     let started = Instant::now();
     let body = json!({"prompt": "go", "options": {"max_new_tokens": 24, "ignore_eos": true}});
     let tally = overload::tally(&overload::run(&server.base, &overload_of_100(body, None)).await);
-    eprintln!("overload (tiny model): {tally:?} in {:?}", started.elapsed());
+    eprintln!(
+        "overload (tiny model): {tally:?} in {:?}",
+        started.elapsed()
+    );
     assert_only_ok_or_refused(&tally);
     assert_eq!(tally.ok + tally.refused, 100);
     assert_recovered(&server).await;
@@ -457,7 +467,11 @@ async fn the_checkpoint_directory_vanishing_after_load_harms_no_request() {
         .expect("POST");
     let (status, answer) = checked_json(&spec, "/v1/chat/completions", "post", r).await;
     assert_eq!(status, 200, "{answer}");
-    let r = client.get(server.url("/v1/models")).send().await.expect("GET");
+    let r = client
+        .get(server.url("/v1/models"))
+        .send()
+        .await
+        .expect("GET");
     assert_eq!(r.status(), 200);
     let (mut ws, _) = Client::open(&server.base, Arc::new(WsSpec::load())).await;
     ws.frame(fixture(IMAGE), 0.0).await;

@@ -21,6 +21,9 @@ pub struct Load {
     pub disconnect_every: Option<usize>,
     /// The `/v1/plan` JSON body of every request.
     pub body: Value,
+    /// A request refused with 429/503 is sent again after its `Retry-After`, up to this many times
+    /// in all (0: never); the outcome is that of its last attempt.
+    pub retries: usize,
     /// Each request's whole-exchange limit: a hang guard, not a measurement.
     pub client_timeout: Duration,
 }
@@ -35,6 +38,8 @@ pub enum Outcome {
         retry_after_s: Option<u64>,
         streamed: bool,
         body: String,
+        /// Refusals before this answer (with `Load::retries`).
+        refusals_before: usize,
     },
     /// The client went away after the first `token` event of a 200 stream. (A client meant to
     /// disconnect whose request was refused, or carried no token, is `Answered`.)
@@ -60,6 +65,8 @@ pub struct Tally {
     /// 429 or 503 carrying a `Retry-After` of at least one second.
     pub refused: usize,
     pub disconnected: usize,
+    /// Refusals that were retried (with `Load::retries`), over all requests.
+    pub retried: usize,
     /// Anything else: another status, a refusal without `Retry-After`, a streamed 200 that did not
     /// end in its plan, a transport error or a timeout. Each with a line saying what.
     pub wrong: Vec<String>,
@@ -68,6 +75,12 @@ pub struct Tally {
 pub fn tally(outcomes: &[Outcome]) -> Tally {
     let mut t = Tally::default();
     for (i, o) in outcomes.iter().enumerate() {
+        if let Outcome::Answered {
+            refusals_before, ..
+        } = o
+        {
+            t.retried += refusals_before;
+        }
         match o {
             Outcome::Answered {
                 status: 200,
@@ -76,7 +89,9 @@ pub fn tally(outcomes: &[Outcome]) -> Tally {
                 ..
             } => {
                 if *streamed && !body.contains("event: plan") {
-                    t.wrong.push(format!("request {i}: a 200 stream without its plan: {body}"));
+                    t.wrong.push(format!(
+                        "request {i}: a 200 stream without its plan: {body}"
+                    ));
                 } else {
                     t.ok += 1;
                 }
@@ -108,13 +123,43 @@ pub async fn run(base: &str, load: &Load) -> Vec<Outcome> {
         let (client, gate) = (client.clone(), gate.clone());
         let url = format!("{base}/v1/plan");
         let body = load.body.clone();
+        let retries = load.retries;
         let disconnect = load.disconnect_every.is_some_and(|n| i % n.max(1) == 0);
         let streamed = disconnect || i % load.stream_every.max(1) == 0;
         tasks.push(tokio::spawn(async move {
             let Ok(_permit) = gate.acquire_owned().await else {
                 return Outcome::Failed("the gate closed".into());
             };
-            one(&client, &url, &body, streamed, disconnect).await
+            let mut refusals = 0;
+            loop {
+                let outcome = one(&client, &url, &body, streamed, disconnect).await;
+                match outcome {
+                    Outcome::Answered {
+                        status: 429 | 503,
+                        retry_after_s: Some(s),
+                        ..
+                    } if refusals < retries => {
+                        refusals += 1;
+                        tokio::time::sleep(Duration::from_secs(s.min(5))).await;
+                    }
+                    Outcome::Answered {
+                        status,
+                        retry_after_s,
+                        streamed,
+                        body,
+                        ..
+                    } => {
+                        return Outcome::Answered {
+                            status,
+                            retry_after_s,
+                            streamed,
+                            body,
+                            refusals_before: refusals,
+                        }
+                    }
+                    other => return other,
+                }
+            }
         }));
     }
     let mut outcomes = Vec::with_capacity(tasks.len());
@@ -167,12 +212,19 @@ async fn one(
         retry_after_s,
         streamed,
         body: text,
+        refusals_before: 0,
     }
 }
 
 /// The value of one series line (`name{labels}`) in Prometheus text; 0 when absent.
 pub fn metric(text: &str, series: &str) -> f64 {
     text.lines()
-        .find_map(|l| l.strip_prefix(series)?.strip_prefix(' ')?.trim().parse().ok())
+        .find_map(|l| {
+            l.strip_prefix(series)?
+                .strip_prefix(' ')?
+                .trim()
+                .parse()
+                .ok()
+        })
         .unwrap_or(0.0)
 }

@@ -5,6 +5,11 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
+/// The repetition penalties a request may ask for (1 = none): wide enough for any real use, and
+/// within f32's normal range so that the penalty never rounds to 0 or overflows to infinity.
+pub const REPETITION_PENALTY_MIN: f64 = 1e-6;
+pub const REPETITION_PENALTY_MAX: f64 = 1e6;
+
 /// Sampling settings of one request.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -52,13 +57,26 @@ impl SamplingParams {
         if self.top_k == Some(0) {
             return Err("top_k must be ≥ 1".into());
         }
-        if !self.repetition_penalty.is_finite() || self.repetition_penalty <= 0.0 {
+        let p = self.repetition_penalty;
+        // The bounds as f32: a value checked in f64 and then narrowed stays within them.
+        if !(p >= REPETITION_PENALTY_MIN as f32 && p <= REPETITION_PENALTY_MAX as f32) {
             return Err(format!(
-                "repetition_penalty must be > 0, got {}",
-                self.repetition_penalty
+                "repetition_penalty must be in [{REPETITION_PENALTY_MIN:e}, {REPETITION_PENALTY_MAX:e}], got {p}"
             ));
         }
         Ok(())
+    }
+}
+
+/// `repetition_penalty` within [`REPETITION_PENALTY_MIN`, `REPETITION_PENALTY_MAX`] (checked in f64,
+/// before any narrowing to f32, so the message shows what the caller sent).
+pub fn check_repetition_penalty(p: f64) -> Result<f32, String> {
+    if (REPETITION_PENALTY_MIN..=REPETITION_PENALTY_MAX).contains(&p) {
+        Ok(p as f32)
+    } else {
+        Err(format!(
+            "repetition_penalty must be in [{REPETITION_PENALTY_MIN:e}, {REPETITION_PENALTY_MAX:e}], got {p}"
+        ))
     }
 }
 

@@ -41,7 +41,7 @@ pub struct ChatRequest {
     pub service_tier: Option<String>,
     /// Extensions (vLLM-style top-level fields; `extra_body` in the official clients).
     pub top_k: Option<usize>,
-    pub repetition_penalty: Option<f32>,
+    pub repetition_penalty: Option<f64>,
     pub ignore_eos: Option<bool>,
     pub constrain_cot: Option<bool>,
     /// The car's state: rendered before the last user message's content by the driving template,

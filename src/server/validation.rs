@@ -8,6 +8,7 @@ use serde::Deserialize;
 use super::error::ApiError;
 use super::limits::Limits;
 use super::media::{check_image, decode_audio};
+use crate::generate::sampling::check_repetition_penalty;
 use crate::generate::SamplingParams;
 use crate::pipeline::request::{PlanInputs, PlanRequest, RequestOptions};
 use crate::pipeline::GenerateOptions;
@@ -22,7 +23,7 @@ pub struct OptionsJson {
     pub temperature: Option<f64>,
     pub top_k: Option<usize>,
     pub top_p: Option<f64>,
-    pub repetition_penalty: Option<f32>,
+    pub repetition_penalty: Option<f64>,
     pub seed: Option<u64>,
     pub ignore_eos: Option<bool>,
     /// Enforce the canonical CoT format on the token stream.
@@ -54,11 +55,15 @@ pub fn check_options(opts: &OptionsJson, limits: &Limits) -> Result<Checked, Api
             limits.max_new_tokens
         )));
     }
+    let repetition_penalty = match opts.repetition_penalty {
+        Some(p) => check_repetition_penalty(p).map_err(ApiError::unprocessable)?,
+        None => 1.0,
+    };
     let sampling = SamplingParams {
         temperature: opts.temperature.unwrap_or(0.0),
         top_k: opts.top_k,
         top_p: opts.top_p,
-        repetition_penalty: opts.repetition_penalty.unwrap_or(1.0),
+        repetition_penalty,
         seed: opts.seed.unwrap_or(0),
     };
     sampling.validate().map_err(ApiError::unprocessable)?;
@@ -332,6 +337,20 @@ mod tests {
                 max_pixels: Some(5),
                 ..Default::default()
             },
+            // Found by schemathesis: 5e-324 rounded to an f32 0 ("must be > 0, got 0"), and
+            // 1.8e308 failed f32 parsing as a 400; both are outside the documented range now.
+            OptionsJson {
+                repetition_penalty: Some(5e-324),
+                ..Default::default()
+            },
+            OptionsJson {
+                repetition_penalty: Some(1.7976931348623155e308),
+                ..Default::default()
+            },
+            OptionsJson {
+                repetition_penalty: Some(0.0),
+                ..Default::default()
+            },
         ] {
             assert_eq!(
                 kind(check_options(&bad, &limits)),
@@ -355,6 +374,13 @@ mod tests {
             ..Default::default()
         };
         let d = check_options(&short, &limits).expect("valid").deadline;
+        for fine in [1e-6, 1.1, 1e6] {
+            let penalty = OptionsJson {
+                repetition_penalty: Some(fine),
+                ..Default::default()
+            };
+            assert!(check_options(&penalty, &limits).is_ok(), "{fine}");
+        }
         assert!(d <= Instant::now() + Duration::from_secs_f64(2.5));
         for (name, opts) in [
             (

@@ -556,3 +556,29 @@ fn is_capacity_error(e: &axum::Error) -> bool {
     }
     false
 }
+
+#[cfg(test)]
+mod tests {
+    use super::is_capacity_error;
+
+    /// Issue 13: transport errors used to be classified by searching their text for "too long" /
+    /// "limit", so any error saying so was answered `message_too_large`.
+    #[test]
+    fn only_the_size_cap_found_by_type_is_message_too_large() {
+        let cap = tungstenite::Error::Capacity(tungstenite::error::CapacityError::MessageTooLong {
+            size: 10,
+            max_size: 5,
+        });
+        assert!(is_capacity_error(&axum::Error::new(cap)));
+        for text in [
+            "rate limit reached",
+            "header line too long",
+            "Message too long",
+        ] {
+            let io = tungstenite::Error::Io(std::io::Error::other(text));
+            assert!(!is_capacity_error(&axum::Error::new(io)), "{text}");
+            let plain = std::io::Error::other(text);
+            assert!(!is_capacity_error(&axum::Error::new(plain)), "{text}");
+        }
+    }
+}
