@@ -68,7 +68,8 @@ paths:
                 $ref: '#/components/schemas/PlanResponse'
             text/event-stream:
               schema:
-                type: string
+                description: Each event of the stream; its `data` is JSON of the schema `x-sse-events` names for its `event`.
+                $ref: '#/components/schemas/PlanSseEvent'
           x-sse-events:
             token:
               $ref: '#/components/schemas/PlanTokenEvent'
@@ -104,7 +105,8 @@ paths:
                 $ref: '#/components/schemas/ChatCompletion'
             text/event-stream:
               schema:
-                type: string
+                description: Each event of the stream; its `data` is JSON of the schema `x-sse-events` names, or the terminator.
+                $ref: '#/components/schemas/ChatSseEvent'
           x-sse-events:
             message:
               oneOf:
@@ -244,6 +246,24 @@ components:
         application/json:
           schema: { $ref: '#/components/schemas/Error' }
   schemas:
+    PlanSseEvent:
+      type: object
+      description: One Server-Sent Event of a streamed plan, as a client parses it.
+      required: [event, data]
+      properties:
+        event: { type: string, enum: [token, plan, error] }
+        data: { type: string }
+        id: { type: string }
+        retry: { type: integer, minimum: 0 }
+    ChatSseEvent:
+      type: object
+      description: One Server-Sent Event of a streamed chat completion (unnamed, so `message`), as a client parses it.
+      required: [data]
+      properties:
+        event: { type: string, const: message }
+        data: { type: string }
+        id: { type: string }
+        retry: { type: integer, minimum: 0 }
     Error:
       type: object
       additionalProperties: false
@@ -552,7 +572,7 @@ components:
         `repetition_penalty`, `ignore_eos`, `constrain_cot`, `ego` (rendered by the driving template
         before the last user message's content; the start of the plan's kinematic check).
       properties:
-        model: { type: string }
+        model: { type: [string, 'null'], description: 'The served model id (or absent / null: the served model).' }
         messages:
           type: array
           minItems: 1

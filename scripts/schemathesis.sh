@@ -7,6 +7,7 @@
 #
 #   scripts/schemathesis.sh                  # 100 examples per operation, seed 13
 #   MAX_EXAMPLES=300 SEED=7 scripts/schemathesis.sh
+#   ECHOVLA_BIN=target/release/echovla scripts/schemathesis.sh   # skip the build
 #
 # Reports (JUnit, NDJSON) and the server log go to .cache/schemathesis/. Results are recorded in
 # docs/reliability.md.
@@ -20,19 +21,27 @@ MODEL=${MODEL:-tests/fixtures/models/tiny-omni}
 PORT=${PORT:-18313}
 VENV=.cache/schemathesis-venv
 OUT=.cache/schemathesis
-# Every response check schemathesis has that applies to a server without stateful resources or
-# auth schemes to probe: no 5xx; status codes, content types, headers and bodies as documented;
-# invalid data refused and valid data accepted (4xx only where the spec documents it).
-CHECKS=${CHECKS:-not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance,response_schema_conformance,negative_data_rejection,positive_data_acceptance,unsupported_method}
+# The response checks that apply to this server: no 5xx; status codes, content types, headers and
+# bodies as documented; schema-violating requests refused; undocumented methods refused.
+# Not `positive_data_acceptance` (schema-valid data must get 2xx): a schema cannot say "the bytes
+# of a JPEG" or "a WAV", so schema-valid media are refused (415/422) as documented, and OpenAI
+# parameters at values the model cannot honour are documented 422s. Run it alone with
+# CHECKS=positive_data_acceptance to see those (docs/reliability.md lists what it found).
+CHECKS=${CHECKS:-not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance,response_schema_conformance,negative_data_rejection,unsupported_method}
 
 if ! "$VENV/bin/schemathesis" --version 2>/dev/null | grep -q "$SCHEMATHESIS_VERSION"; then
     python3 -m venv "$VENV"
     "$VENV/bin/pip" install --quiet "schemathesis==$SCHEMATHESIS_VERSION"
 fi
 
-nice -n 19 cargo build --release --bin echovla
+# ECHOVLA_BIN: an echovla binary already built (e.g. the one `cargo test --release` leaves in
+# target/release); otherwise it is built here.
+if [ -z "${ECHOVLA_BIN:-}" ]; then
+    nice -n 19 cargo build --release --bin echovla
+    ECHOVLA_BIN=target/release/echovla
+fi
 mkdir -p "$OUT"
-target/release/echovla serve --model "$MODEL" --host 127.0.0.1 --port "$PORT" \
+"$ECHOVLA_BIN" serve --model "$MODEL" --host 127.0.0.1 --port "$PORT" \
     >"$OUT/serve.log" 2>&1 &
 SERVER=$!
 trap 'kill "$SERVER" 2>/dev/null || true; wait "$SERVER" 2>/dev/null || true' EXIT

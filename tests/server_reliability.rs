@@ -391,6 +391,67 @@ async fn the_served_audio_limit_is_the_one_the_model_thread_applies() {
     server.stop().await;
 }
 
+/// What `scripts/schemathesis.sh` found, answered as proto/openapi.yaml documents: a repetition
+/// penalty outside [1e-6, 1e6] is 422 (5e-324 used to become an f32 0, 1.8e308 a 400), a
+/// `max_tokens` of 0 is refused even beside a valid `max_completion_tokens` (it used to pass), and a
+/// null `model` is the served model.
+#[tokio::test]
+async fn what_schemathesis_found_is_answered_as_documented() {
+    let spec = Spec::load();
+    let server = TestServer::start(ServerConfig::default(), scripted(2, Duration::ZERO)).await;
+    server.wait_ready().await;
+    let client = reqwest::Client::new();
+    let user = json!([{"role": "user", "content": "go"}]);
+    let cases = [
+        (
+            "/v1/plan",
+            json!({"prompt": "go", "options": {"repetition_penalty": 5e-324}}),
+            422,
+        ),
+        (
+            "/v1/plan",
+            json!({"prompt": "go", "options": {"repetition_penalty": 1.7976931348623155e308}}),
+            422,
+        ),
+        (
+            "/v1/plan",
+            json!({"prompt": "go", "options": {"repetition_penalty": 1e-6, "max_new_tokens": 2}}),
+            200,
+        ),
+        (
+            "/v1/chat/completions",
+            json!({"messages": user, "repetition_penalty": 5e-324}),
+            422,
+        ),
+        (
+            "/v1/chat/completions",
+            json!({"messages": user, "max_tokens": 0, "max_completion_tokens": 1}),
+            422,
+        ),
+        (
+            "/v1/chat/completions",
+            json!({"messages": user, "max_completion_tokens": 0, "max_tokens": 1}),
+            422,
+        ),
+        (
+            "/v1/chat/completions",
+            json!({"messages": user, "model": null, "max_tokens": 2}),
+            200,
+        ),
+    ];
+    for (path, body, want) in cases {
+        let r = client
+            .post(server.url(path))
+            .json(&body)
+            .send()
+            .await
+            .expect("POST");
+        let (status, answer) = checked_json(&spec, path, "post", r).await;
+        assert_eq!(status, want, "{path} {body}: {answer}");
+    }
+    server.stop().await;
+}
+
 /// Loads the tiny model from a copy, then deletes the copy before any request: the weights are read
 /// into memory at load (no mapping of the files is kept) and nothing reads the directory again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

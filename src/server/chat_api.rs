@@ -181,6 +181,18 @@ fn options(req: &ChatRequest) -> Result<OptionsJson, ApiError> {
         }
         s => s.map(|s| s as u64),
     };
+    // Both are checked: `max_completion_tokens` wins, but a 0 in `max_tokens` beside it is still
+    // outside the documented range (found by schemathesis).
+    for (name, value) in [
+        ("max_tokens", req.max_tokens),
+        ("max_completion_tokens", req.max_completion_tokens),
+    ] {
+        if value == Some(0) {
+            return Err(ApiError::unprocessable(format!(
+                "{name} must be ≥ 1, got 0"
+            )));
+        }
+    }
     Ok(OptionsJson {
         max_new_tokens: req.max_completion_tokens.or(req.max_tokens),
         temperature: req.temperature,
