@@ -285,22 +285,22 @@ components:
     Options:
       type: object
       additionalProperties: false
-      description: Generation options. Greedy decoding unless `temperature` > 0.
+      description: Generation options. Greedy decoding unless `temperature` > 0. A null field is the same as an absent one.
       properties:
-        max_new_tokens: { type: integer, minimum: 1, description: 'At most the server''s cap (default 1024).' }
-        temperature: { type: number, minimum: 0 }
-        top_k: { type: integer, minimum: 1 }
-        top_p: { type: number, exclusiveMinimum: 0, maximum: 1 }
-        repetition_penalty: { type: number, minimum: 1.0e-6, maximum: 1.0e6, description: '1 = none; > 1 discourages repeated tokens.' }
-        seed: { type: integer, minimum: 0 }
-        ignore_eos: { type: boolean }
-        constrain_cot: { type: boolean, description: "Enforce the canonical chain-of-thought format (default: on for the demo model, off otherwise)." }
-        min_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
-        max_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
-        video_min_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
-        video_max_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
-        fps: { type: number, exclusiveMinimum: 0, description: Frame rate of `frame` parts. }
-        timeout_s: { type: number, exclusiveMinimum: 0, description: 'At most the server''s request timeout (--request-timeout-s); larger values are refused (422).' }
+        max_new_tokens: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s cap (default 1024).' }
+        temperature: { type: [number, 'null'], minimum: 0 }
+        top_k: { type: [integer, 'null'], minimum: 1 }
+        top_p: { type: [number, 'null'], exclusiveMinimum: 0, maximum: 1 }
+        repetition_penalty: { type: [number, 'null'], minimum: 1.0e-6, maximum: 1.0e6, description: '1 = none; > 1 discourages repeated tokens.' }
+        seed: { type: [integer, 'null'], minimum: 0 }
+        ignore_eos: { type: [boolean, 'null'] }
+        constrain_cot: { type: [boolean, 'null'], description: "Enforce the canonical chain-of-thought format (default: on for the demo model, off otherwise)." }
+        min_pixels: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        max_pixels: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        video_min_pixels: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        video_max_pixels: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        fps: { type: [number, 'null'], exclusiveMinimum: 0, description: Frame rate of `frame` parts. }
+        timeout_s: { type: [number, 'null'], exclusiveMinimum: 0, description: 'At most the server''s request timeout (--request-timeout-s); larger values are refused (422).' }
     PlanMultipart:
       type: object
       additionalProperties: false
@@ -336,22 +336,26 @@ components:
     PlanJsonRequest:
       type: object
       additionalProperties: false
+      description: A null `image`, `audio`, `prompt`, `system` or `ego` is the same as an absent one.
       properties:
         image:
-          type: string
+          type: [string, 'null']
           minLength: 1
           description: Base64 (or a `data:` URL) of a JPEG, PNG, WebP or BMP image.
         frames:
           type: array
           items: { type: string, minLength: 1 }
         audio:
-          type: string
+          type: [string, 'null']
           minLength: 1
           description: Base64 of a WAV file.
-        prompt: { type: string }
-        system: { type: string }
+        prompt: { type: [string, 'null'] }
+        system: { type: [string, 'null'] }
         options: { $ref: '#/components/schemas/Options' }
-        ego: { $ref: '#/components/schemas/EgoState' }
+        ego:
+          oneOf:
+            - type: 'null'
+            - $ref: '#/components/schemas/EgoState'
         timing: { $ref: '#/components/schemas/InputTimes' }
     PastPoint:
       type: object
@@ -618,7 +622,7 @@ components:
       required: [role, content]
       properties:
         role: { type: string, enum: [system, developer, user, assistant] }
-        name: { type: string }
+        name: { type: [string, 'null'] }
         content:
           oneOf:
             - type: string
@@ -643,7 +647,7 @@ components:
               required: [url]
               properties:
                 url: { type: string, pattern: '^data:image/[^;]+;base64,', description: 'A data: URL; nothing is fetched.' }
-                detail: { type: string }
+                detail: { type: [string, 'null'] }
         - type: object
           additionalProperties: false
           required: [type, input_audio]
