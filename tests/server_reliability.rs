@@ -580,7 +580,16 @@ async fn shutdown_drains_http_and_closes_websockets_going_away() {
             tokio::spawn(r)
         })
         .collect();
-    wait_metric(&server, "echovla_in_flight", 1.0).await;
+    // All three admitted (running or queued) before the signal: one still on its way would be
+    // refused as shutting_down (503), which is right, but not what this test is about.
+    let until = Instant::now() + Duration::from_secs(20);
+    while Instant::now() < until {
+        let text = server.metrics().await;
+        if metric(&text, "echovla_in_flight") + metric(&text, "echovla_queue_depth") >= 3.0 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     server.signal_stop();
     for r in in_flight {
         let r = r.await.expect("no panic").expect("answered, not dropped");
