@@ -68,7 +68,8 @@ paths:
                 $ref: '#/components/schemas/PlanResponse'
             text/event-stream:
               schema:
-                type: string
+                description: Each event of the stream; its `data` is JSON of the schema `x-sse-events` names for its `event`.
+                $ref: '#/components/schemas/PlanSseEvent'
           x-sse-events:
             token:
               $ref: '#/components/schemas/PlanTokenEvent'
@@ -104,7 +105,8 @@ paths:
                 $ref: '#/components/schemas/ChatCompletion'
             text/event-stream:
               schema:
-                type: string
+                description: Each event of the stream; its `data` is JSON of the schema `x-sse-events` names, or the terminator.
+                $ref: '#/components/schemas/ChatSseEvent'
           x-sse-events:
             message:
               oneOf:
@@ -244,6 +246,24 @@ components:
         application/json:
           schema: { $ref: '#/components/schemas/Error' }
   schemas:
+    PlanSseEvent:
+      type: object
+      description: One Server-Sent Event of a streamed plan, as a client parses it.
+      required: [event, data]
+      properties:
+        event: { type: string, enum: [token, plan, error] }
+        data: { type: string }
+        id: { type: string }
+        retry: { type: integer, minimum: 0 }
+    ChatSseEvent:
+      type: object
+      description: One Server-Sent Event of a streamed chat completion (unnamed, so `message`), as a client parses it.
+      required: [data]
+      properties:
+        event: { type: string, const: message }
+        data: { type: string }
+        id: { type: string }
+        retry: { type: integer, minimum: 0 }
     Error:
       type: object
       additionalProperties: false
@@ -265,28 +285,29 @@ components:
     Options:
       type: object
       additionalProperties: false
-      description: Generation options. Greedy decoding unless `temperature` > 0.
+      description: Generation options. Greedy decoding unless `temperature` > 0. A null field is the same as an absent one.
       properties:
-        max_new_tokens: { type: integer, minimum: 1, description: 'At most the server''s cap (default 1024).' }
-        temperature: { type: number, minimum: 0 }
-        top_k: { type: integer, minimum: 1 }
-        top_p: { type: number, exclusiveMinimum: 0, maximum: 1 }
-        repetition_penalty: { type: number, exclusiveMinimum: 0 }
-        seed: { type: integer, minimum: 0 }
-        ignore_eos: { type: boolean }
-        constrain_cot: { type: boolean, description: "Enforce the canonical chain-of-thought format (default: on for the demo model, off otherwise)." }
-        min_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
-        max_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
-        video_min_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
-        video_max_pixels: { type: integer, minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
-        fps: { type: number, exclusiveMinimum: 0, description: Frame rate of `frame` parts. }
-        timeout_s: { type: number, exclusiveMinimum: 0, description: 'At most the server''s request timeout (--request-timeout-s); larger values are refused (422).' }
+        max_new_tokens: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s cap (default 1024).' }
+        temperature: { type: [number, 'null'], minimum: 0 }
+        top_k: { type: [integer, 'null'], minimum: 1 }
+        top_p: { type: [number, 'null'], exclusiveMinimum: 0, maximum: 1 }
+        repetition_penalty: { type: [number, 'null'], minimum: 1.0e-6, maximum: 1.0e6, description: '1 = none; > 1 discourages repeated tokens.' }
+        seed: { type: [integer, 'null'], minimum: 0 }
+        ignore_eos: { type: [boolean, 'null'] }
+        constrain_cot: { type: [boolean, 'null'], description: "Enforce the canonical chain-of-thought format (default: on for the demo model, off otherwise)." }
+        min_pixels: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        max_pixels: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        video_min_pixels: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        video_max_pixels: { type: [integer, 'null'], minimum: 1, description: 'At most the server''s --max-resized-pixels (422 otherwise).' }
+        fps: { type: [number, 'null'], exclusiveMinimum: 0, description: Frame rate of `frame` parts. }
+        timeout_s: { type: [number, 'null'], exclusiveMinimum: 0, description: 'At most the server''s request timeout (--request-timeout-s); larger values are refused (422).' }
     PlanMultipart:
       type: object
       additionalProperties: false
       properties:
         image:
           type: string
+          minLength: 1
           contentMediaType: application/octet-stream
           description: A JPEG, PNG, WebP or BMP camera image.
         frame:
@@ -294,9 +315,11 @@ components:
           description: Camera frames, oldest first (instead of `image`); repeat the part.
           items:
             type: string
+            minLength: 1
             contentMediaType: application/octet-stream
         audio:
           type: string
+          minLength: 1
           contentMediaType: audio/wav
           description: The spoken command as a WAV file.
         prompt:
@@ -313,20 +336,26 @@ components:
     PlanJsonRequest:
       type: object
       additionalProperties: false
+      description: A null `image`, `audio`, `prompt`, `system` or `ego` is the same as an absent one.
       properties:
         image:
-          type: string
+          type: [string, 'null']
+          minLength: 1
           description: Base64 (or a `data:` URL) of a JPEG, PNG, WebP or BMP image.
         frames:
           type: array
-          items: { type: string }
+          items: { type: string, minLength: 1 }
         audio:
-          type: string
+          type: [string, 'null']
+          minLength: 1
           description: Base64 of a WAV file.
-        prompt: { type: string }
-        system: { type: string }
+        prompt: { type: [string, 'null'] }
+        system: { type: [string, 'null'] }
         options: { $ref: '#/components/schemas/Options' }
-        ego: { $ref: '#/components/schemas/EgoState' }
+        ego:
+          oneOf:
+            - type: 'null'
+            - $ref: '#/components/schemas/EgoState'
         timing: { $ref: '#/components/schemas/InputTimes' }
     PastPoint:
       type: object
@@ -548,7 +577,7 @@ components:
         `repetition_penalty`, `ignore_eos`, `constrain_cot`, `ego` (rendered by the driving template
         before the last user message's content; the start of the plan's kinematic check).
       properties:
-        model: { type: string }
+        model: { type: [string, 'null'], description: 'The served model id (or absent / null: the served model).' }
         messages:
           type: array
           minItems: 1
@@ -581,7 +610,7 @@ components:
         store: { type: [boolean, 'null'] }
         service_tier: { type: [string, 'null'] }
         top_k: { type: [integer, 'null'], minimum: 1 }
-        repetition_penalty: { type: [number, 'null'], exclusiveMinimum: 0 }
+        repetition_penalty: { type: [number, 'null'], minimum: 1.0e-6, maximum: 1.0e6 }
         ignore_eos: { type: [boolean, 'null'] }
         constrain_cot: { type: [boolean, 'null'] }
         ego:
@@ -594,7 +623,7 @@ components:
       required: [role, content]
       properties:
         role: { type: string, enum: [system, developer, user, assistant] }
-        name: { type: string }
+        name: { type: [string, 'null'] }
         content:
           oneOf:
             - type: string
@@ -619,7 +648,7 @@ components:
               required: [url]
               properties:
                 url: { type: string, pattern: '^data:image/[^;]+;base64,', description: 'A data: URL; nothing is fetched.' }
-                detail: { type: string }
+                detail: { type: [string, 'null'] }
         - type: object
           additionalProperties: false
           required: [type, input_audio]
