@@ -7,6 +7,7 @@
 pub mod audio;
 pub mod cli;
 pub mod config;
+pub mod device;
 pub mod dump;
 pub mod engine;
 pub mod generate;

@@ -39,20 +39,7 @@ impl ModelArgs {
 }
 
 pub fn parse_device(s: &str) -> anyhow::Result<Device> {
-    match s {
-        "cpu" => Ok(Device::Cpu),
-        cuda if cuda.starts_with("cuda") => {
-            let ordinal = match cuda.strip_prefix("cuda:") {
-                Some(n) => n
-                    .parse()
-                    .with_context(|| format!("bad device ordinal in {cuda:?}"))?,
-                None => 0,
-            };
-            Device::new_cuda(ordinal)
-                .with_context(|| format!("cannot open {cuda} (is the build's `cuda` feature on?)"))
-        }
-        other => anyhow::bail!("unknown device {other:?} (expected cpu or cuda[:N])"),
-    }
+    Ok(crate::device::open(s)?)
 }
 
 /// Pixel budgets after resizing (the processor config's when absent).

@@ -13,7 +13,7 @@ use crate::model::thinker::Thinker;
 use crate::prompt::byte_level::byte_to_char;
 use crate::prompt::tokenizer::{SpecialTokenNames, Tokenizer};
 use crate::vision::{ImageProcessor, VideoProcessor};
-use crate::weights::random::RandomBackend;
+use crate::weights::random::{DeviceRandomBackend, RandomBackend};
 
 /// The model name every demo response carries.
 pub const DEMO_MODEL_NAME: &str = "echovla-demo-random-weights";
@@ -157,8 +157,37 @@ impl Pipeline {
         seed: u64,
         device: &Device,
     ) -> Result<Self, PipelineError> {
-        let dtype = DType::F32;
-        let vb = RandomBackend::var_builder(seed, dtype, device);
+        let vb = RandomBackend::var_builder(seed, DType::F32, device);
+        Self::from_random_var_builder(name, config, tokenizer, processors, vb)
+    }
+
+    /// As [`Pipeline::with_random_weights`] at `dtype`, the weights drawn on the device itself
+    /// ([`DeviceRandomBackend`]): a 3B-shaped model is built in seconds on a GPU where drawing on
+    /// the host and copying would take minutes. Not reproducible on the CPU.
+    pub fn with_device_random_weights(
+        name: &str,
+        config: &ModelConfig,
+        tokenizer: Tokenizer,
+        processors: Processors,
+        seed: u64,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self, PipelineError> {
+        let vb = DeviceRandomBackend::var_builder(seed, dtype, device)?;
+        let p = Self::from_random_var_builder(name, config, tokenizer, processors, vb)?;
+        // Drawn on this thread's stream; other threads (the engine's worker) use their own.
+        crate::device::synchronize(device)?;
+        Ok(p)
+    }
+
+    fn from_random_var_builder(
+        name: &str,
+        config: &ModelConfig,
+        tokenizer: Tokenizer,
+        processors: Processors,
+        vb: candle_nn::VarBuilder<'static>,
+    ) -> Result<Self, PipelineError> {
+        let (dtype, device) = (vb.dtype(), vb.device().clone());
         let thinker = Thinker::new(&config.thinker, vb)?;
         Ok(Self {
             name: name.to_string(),
@@ -168,7 +197,7 @@ impl Pipeline {
             tokenizer,
             processors,
             limits: RequestLimits::default(),
-            device: device.clone(),
+            device,
             dtype,
             plan_frame: Default::default(),
             plan_checks: Default::default(),

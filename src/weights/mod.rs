@@ -86,6 +86,7 @@ impl Checkpoint {
             None => None,
         };
         let dtype = opts.dtype.unwrap_or_else(|| default_dtype(device));
+        check_fits(&shards, config.kind.weight_prefix(), dtype, device)?;
         let backend = CheckpointBackend::new(
             shards,
             config.kind.weight_prefix().to_string(),
@@ -123,6 +124,50 @@ impl Checkpoint {
     pub fn shards(&self) -> &Shards {
         self.backend.shards()
     }
+}
+
+/// Bytes of the thinker's tensors (those under `prefix`) once converted to `dtype`: what the
+/// weights occupy on the device (float tensors take `dtype`'s size, others keep their own).
+pub fn thinker_bytes(shards: &Shards, prefix: &str, dtype: DType) -> u64 {
+    shards
+        .infos()
+        .into_iter()
+        .filter(|(name, _)| name.starts_with(prefix))
+        .map(|(_, info)| {
+            let n: usize = info.shape.iter().product();
+            let size = if shards::is_float(info.dtype) {
+                dtype.size_in_bytes()
+            } else {
+                info.dtype.bitsize().div_ceil(8)
+            };
+            (n * size) as u64
+        })
+        .sum()
+}
+
+/// On a GPU, refuses a checkpoint whose weights at `dtype` exceed the card's free memory (a clear
+/// error instead of an allocation failure halfway through the load). The CPU is not checked: there
+/// the shards are memory-mapped and the OS pages them.
+fn check_fits(
+    shards: &Shards,
+    prefix: &str,
+    dtype: DType,
+    device: &Device,
+) -> Result<(), WeightsError> {
+    let Some((free, total)) = crate::device::memory_info(device) else {
+        return Ok(());
+    };
+    let needed = thinker_bytes(shards, prefix, dtype);
+    if needed > free as u64 {
+        return Err(WeightsError::DoesNotFit {
+            needed,
+            free: free as u64,
+            total: total as u64,
+            dtype,
+            device: crate::device::name(device),
+        });
+    }
+    Ok(())
 }
 
 /// A local directory, or an `org/name` repo id resolved in the offline HF cache.
