@@ -126,7 +126,10 @@ mod tests {
             let err = open(spec).unwrap_err();
             assert!(matches!(err, DeviceError::NotCompiled { .. }), "{err}");
             let msg = err.to_string();
-            assert!(msg.contains("--features cuda") && msg.contains(spec), "{msg}");
+            assert!(
+                msg.contains("--features cuda") && msg.contains(spec),
+                "{msg}"
+            );
         }
     }
 }

@@ -146,8 +146,9 @@ fn load(fixtures: &Path, case: &Case, device: &Device, dtype: DType) -> Result<P
 fn run_case(fixtures: &Path, case: &Case, device: &Device, dtype: DType) -> Result<Value> {
     let p = load(fixtures, case, device, dtype)?;
     let dump = dump_case(&p, case)?;
-    let reference = candle_core::safetensors::load(case.dir.join("reference.safetensors"), &Device::Cpu)
-        .map_err(err)?;
+    let reference =
+        candle_core::safetensors::load(case.dir.join("reference.safetensors"), &Device::Cpu)
+            .map_err(err)?;
     let mut out = compare(&dump, &reference, dtype)?;
     if dtype == DType::BF16 && !device.is_cpu() {
         let cpu = dump_case(&load(fixtures, case, &Device::Cpu, dtype)?, case)?;
@@ -180,8 +181,10 @@ fn dump_case(p: &Pipeline, case: &Case) -> Result<Dump> {
             video_max_pixels: video_size["longest_edge"].as_u64().map(|v| v as usize),
             ..Default::default()
         };
-        p.run(&conversation, &opts, Some(&mut dump), |_| ControlFlow::Continue(()))
-            .map_err(err)?;
+        p.run(&conversation, &opts, Some(&mut dump), |_| {
+            ControlFlow::Continue(())
+        })
+        .map_err(err)?;
     } else {
         let mut messages = Vec::new();
         for m in msgs {
@@ -192,11 +195,16 @@ fn dump_case(p: &Pipeline, case: &Case) -> Result<Dump> {
                     other => return Err(format!("text case with a media part {:?}", other.kind())),
                 }
             }
-            messages.push(Message { role: m.role, parts });
+            messages.push(Message {
+                role: m.role,
+                parts,
+            });
         }
         let ids = p.text_prompt_ids(&messages).map_err(err)?;
-        p.generate_text(&ids, &generate, Some(&mut dump), |_| ControlFlow::Continue(()))
-            .map_err(err)?;
+        p.generate_text(&ids, &generate, Some(&mut dump), |_| {
+            ControlFlow::Continue(())
+        })
+        .map_err(err)?;
     }
     Ok(dump)
 }
@@ -218,14 +226,24 @@ fn agreement(got: &Tensor, want: &Tensor) -> Result<(usize, usize)> {
 fn compare(dump: &Dump, reference: &HashMap<String, Tensor>, dtype: DType) -> Result<Value> {
     let mut out = json!({});
     let mut ok = true;
-    for name in ["input_ids", "position_ids", "rope_deltas", "image_grid_thw", "video_grid_thw"] {
+    for name in [
+        "input_ids",
+        "position_ids",
+        "rope_deltas",
+        "image_grid_thw",
+        "video_grid_thw",
+    ] {
         if let Some(want) = reference.get(name) {
             let same = dump.get(name).map(ints).transpose()? == Some(ints(want)?);
             out[format!("{name}_identical")] = json!(same);
             ok &= same;
         }
     }
-    let bar = if dtype == DType::F32 { F32_BAR } else { BF16_FIXTURE_BAR };
+    let bar = if dtype == DType::F32 {
+        F32_BAR
+    } else {
+        BF16_FIXTURE_BAR
+    };
     for name in ["audio_embeds", "image_embeds", "video_embeds", "logits"] {
         if let Some(want) = reference.get(name) {
             let got = dump

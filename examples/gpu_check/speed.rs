@@ -20,7 +20,9 @@ use candle_core::{DType, Device, Tensor};
 use echovla::audio::mel::{FeatureExtractorConfig, LogMelSpectrogram};
 use echovla::audio::wav::{read_wav_file, AudioClip, AudioLimits};
 use echovla::config::{ModelConfig, TextConfig};
-use echovla::pipeline::request::{AudioInput, Conversation, EncodedMedia, MediaInput, RequestOptions};
+use echovla::pipeline::request::{
+    AudioInput, Conversation, EncodedMedia, MediaInput, RequestOptions,
+};
 use echovla::pipeline::{GenerateOptions, Pipeline, Processors};
 use echovla::prompt::conversation::{Message, Part};
 use echovla::prompt::tokenizer::Tokenizer;
@@ -124,7 +126,10 @@ fn measure(
     eprintln!("speed: ttft {:.0} ms", ttfts[ttfts.len() / 2]);
 
     // Batch 1: after a short text prompt and after the multimodal prompt.
-    let text_prompt = text_ids(&p, "Describe the road ahead and what the driver should do next.")?;
+    let text_prompt = text_ids(
+        &p,
+        "Describe the road ahead and what the driver should do next.",
+    )?;
     let gen = GenerateOptions {
         max_new_tokens: decode_tokens,
         ignore_eos: true,
@@ -253,11 +258,7 @@ fn text_ids(p: &Pipeline, text: &str) -> Result<Vec<u32>> {
 
 /// `batch` copies of the prompt, prefilled, then stepped together; tokens/s over the timed steps
 /// (the first step, which samples from the prefill logits, is left out).
-fn batched_decode(
-    p: &Pipeline,
-    batch: usize,
-    steps: usize,
-) -> Result<(f64, usize)> {
+fn batched_decode(p: &Pipeline, batch: usize, steps: usize) -> Result<(f64, usize)> {
     let conversation: Conversation = vec![Message {
         role: "user".to_string(),
         parts: vec![Part::Text(

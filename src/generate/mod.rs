@@ -14,6 +14,13 @@ pub use sampling::{Sampler, SamplingParams};
 pub trait Decoder {
     type Error;
     fn step(&mut self, token: u32) -> Result<Vec<f32>, Self::Error>;
+
+    /// Feeds `token` and returns the greedy choice of the next one (the first of the highest
+    /// logits). A GPU decoder overrides it to take the argmax on the device and copy one id back
+    /// instead of the whole vocabulary row.
+    fn step_greedy(&mut self, token: u32) -> Result<u32, Self::Error> {
+        Ok(sampling::argmax(&self.step(token)?))
+    }
 }
 
 /// Restricts the tokens allowed at each step (constrained decoding).
@@ -119,6 +126,12 @@ impl Generation {
             }
             None => sampler.sample(logits, &self.context, None),
         };
+        self.push(token)
+    }
+
+    /// Records a token chosen elsewhere ([`Decoder::step_greedy`]); as [`Generation::next_token`]
+    /// returns it, with why it ends the generation, if it does.
+    pub fn push(&mut self, token: u32) -> (u32, Option<FinishReason>) {
         self.ids.push(token);
         self.context.push(token);
         let finish = if self.stop.eos_token_ids.contains(&token) && !self.stop.ignore_eos {
@@ -240,6 +253,24 @@ mod tests {
         assert_eq!(g.finish_reason, FinishReason::Length);
         // No decoder step is wasted after the last token.
         assert_eq!(d.steps, 9);
+    }
+
+    #[test]
+    fn step_greedy_is_the_first_argmax_of_step_and_push_keeps_the_stop_rules() {
+        let mut d = Counter { vocab: 5, steps: 0 };
+        assert_eq!(d.step_greedy(3).unwrap(), 4);
+        assert_eq!(d.step_greedy(4).unwrap(), 0);
+        let mut g = Generation::new(
+            &[1],
+            StopConfig {
+                max_new_tokens: 2,
+                eos_token_ids: vec![7],
+                ignore_eos: false,
+            },
+        );
+        assert_eq!(g.push(3), (3, None));
+        assert_eq!(g.push(7), (7, Some(FinishReason::Stop)));
+        assert_eq!(g.ids(), &[3, 7]);
     }
 
     #[test]

@@ -39,6 +39,12 @@ impl SamplingParams {
         self.temperature <= 0.0
     }
 
+    /// Greedy with nothing that needs the logits on the host (no repetition penalty): the choice
+    /// is the argmax alone, which a GPU takes without copying the logits back.
+    pub fn is_plain_greedy(&self) -> bool {
+        self.is_greedy() && self.repetition_penalty == 1.0
+    }
+
     /// Rejects settings that cannot be sampled from.
     pub fn validate(&self) -> Result<(), String> {
         if !self.temperature.is_finite() || self.temperature < 0.0 {

@@ -165,4 +165,23 @@ impl crate::generate::Decoder for ThinkerDecoder<'_> {
         let hidden = self.thinker.text.forward(&embeds, &pos, self.cache)?;
         self.thinker.last_logits(&hidden)
     }
+
+    /// On the CPU as the default (host argmax over the copied row); elsewhere the argmax is taken
+    /// on the device and only the id is copied.
+    fn step_greedy(&mut self, token: u32) -> Result<u32> {
+        if self.thinker.text.device().is_cpu() {
+            let logits = self.step(token)?;
+            return Ok(crate::generate::sampling::argmax(&logits));
+        }
+        let embeds = self.thinker.text.embed(&[token])?;
+        let pos = Positions3::text(self.cache.seq_len() as i64 + self.rope_delta, 1);
+        let hidden = self.thinker.text.forward(&embeds, &pos, self.cache)?;
+        let (_, l, _) = hidden.dims3()?;
+        self.thinker
+            .text
+            .logits(&hidden.narrow(1, l - 1, 1)?)?
+            .flatten_all()?
+            .argmax(0)?
+            .to_scalar::<u32>()
+    }
 }

@@ -82,6 +82,27 @@ impl DecodeState {
             }
             None => self.generation.next_token(logits, &mut self.sampler, None),
         };
+        self.record(p, token, finish)
+    }
+
+    /// Whether the next tokens may be chosen by the decoder itself ([`Advanced`] via
+    /// [`DecodeState::advance_chosen`]): plain greedy and unconstrained.
+    pub fn is_plain_greedy(&self) -> bool {
+        self.grammar.is_none() && self.sampler.params().is_plain_greedy()
+    }
+
+    /// Takes a token the decoder chose (see [`DecodeState::is_plain_greedy`]) and decodes its text.
+    pub fn advance_chosen(&mut self, p: &Pipeline, token: u32) -> Result<Advanced, PipelineError> {
+        let (token, finish) = self.generation.push(token);
+        self.record(p, token, finish)
+    }
+
+    fn record(
+        &mut self,
+        p: &Pipeline,
+        token: u32,
+        finish: Option<FinishReason>,
+    ) -> Result<Advanced, PipelineError> {
         self.first_token_at.get_or_insert_with(Instant::now);
         let delta = if p.eos_token_ids.contains(&token) {
             String::new()

@@ -88,6 +88,12 @@ pub struct GenerateOutput {
     pub generated_ids: Vec<u32>,
 }
 
+/// What the decode loop chooses the next token from.
+enum Next {
+    Logits(Vec<f32>),
+    Token(u32),
+}
+
 /// What `on_text` receives between prefill chunks and for generated tokens that decode to no text:
 /// no text, only the chance to stop the work (return `Break`) without waiting for the next delta.
 pub const POLL: &str = "";
@@ -207,10 +213,15 @@ impl Pipeline {
         } = prefilled;
         let mut state = DecodeState::new(self, &prompt_ids, opts, constrain_cot)?;
         let mut decoder = self.thinker.decoder(&mut cache, rope_delta);
-        let mut logits = first_logits;
+        // On a GPU, plain greedy decoding takes the argmax there: one id crosses per step.
+        let on_device = !self.device.is_cpu() && state.is_plain_greedy();
+        let mut next = Next::Logits(first_logits);
         let mut finish = state.is_exhausted().then_some(FinishReason::Length);
         while finish.is_none() {
-            let step = state.advance(self, &mut logits)?;
+            let step = match &mut next {
+                Next::Logits(logits) => state.advance(self, logits)?,
+                Next::Token(token) => state.advance_chosen(self, *token)?,
+            };
             // Every token gives the caller a chance to stop, text or not (ignored EOS ids, bytes of
             // an unfinished UTF-8 character).
             let text = if step.delta.is_empty() {
@@ -222,8 +233,10 @@ impl Pipeline {
                 finish = Some(FinishReason::Cancelled);
             } else if step.finish.is_some() {
                 finish = step.finish;
+            } else if on_device {
+                next = Next::Token(generate::Decoder::step_greedy(&mut decoder, step.token)?);
             } else {
-                logits = generate::Decoder::step(&mut decoder, step.token)?;
+                next = Next::Logits(generate::Decoder::step(&mut decoder, step.token)?);
             }
         }
         if let Some(dump) = dump {

@@ -130,8 +130,16 @@ mod tests {
         let vb = DeviceRandomBackend::var_builder(1, DType::BF16, &dev)?;
         let w = vb.get((256, 512), "model.layers.0.mlp.up_proj.weight")?;
         assert_eq!((w.dims(), w.dtype()), (&[256, 512][..], DType::BF16));
-        let std = w.to_dtype(DType::F32)?.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?;
-        assert!((std - 1.0 / 512f32.sqrt()).abs() < 0.01 * 1.0 / 512f32.sqrt() * 10.0, "{std}");
+        let std = w
+            .to_dtype(DType::F32)?
+            .sqr()?
+            .mean_all()?
+            .sqrt()?
+            .to_scalar::<f32>()?;
+        assert!(
+            (std - 1.0 / 512f32.sqrt()).abs() < 0.01 * 1.0 / 512f32.sqrt() * 10.0,
+            "{std}"
+        );
         let norm = vb.get(64, "model.norm.weight")?;
         assert_eq!(norm.to_dtype(DType::F32)?.to_vec1::<f32>()?, vec![1.0; 64]);
         Ok(())
