@@ -39,6 +39,10 @@ bundle() {
   if compgen -G "$lib/libnvrtc.so.*" >/dev/null; then
     cp -L "$cuda"/lib/libnvrtc-builtins.so.* "$lib/"
   fi
+  # Symbols off (in place: cargo keeps its own copy under deps/): the binaries travel.
+  for b in "$OUT/echovla" "$OUT/examples/gpu_check"; do
+    [[ -f "$b" ]] && strip --strip-unneeded "$b"
+  done
   echo "bundled into $lib:" >&2
   ls -l "$lib" >&2
   for b in "$OUT/echovla" "$OUT/examples/gpu_check"; do
@@ -69,3 +73,4 @@ end=$(date +%s)
 echo "build done $(date -u +%FT%TZ) in $(( (end - start) / 60 )) min $(( (end - start) % 60 )) s" >&2
 bundle "$CUDA_DIR"
 ls -l "$OUT/echovla" "$OUT/examples/gpu_check" >&2
+du -sh "$OUT/lib" >&2
