@@ -11,6 +11,8 @@
 # for 8.0, 8.6 (3090) and 9.0 (H100/H200) alike, while "90" would give arch-specific compute_90a
 # PTX that runs on 9.0 only. libmoe.a (GGUF MoE/mmq kernels, unused by echovla) then has sm_80
 # SASS, which runs on 8.x. See docs/cuda.md.
+# CUDA_TOOLKIT=13.0 builds with the R580 drivers' compiler (PTX ISA 9.0) instead of 13.5's (9.5),
+# for hosts whose driver predates CUDA 13.5 (scripts/cuda-toolkit.sh).
 # Other knobs: CARGO_TARGET_DIR (default .cache/target-cuda), CARGO_BUILD_JOBS, NICE (default 19).
 set -euo pipefail
 
@@ -58,8 +60,12 @@ fi
 
 export CUDA_HOME="$CUDA_DIR" CUDA_PATH="$CUDA_DIR" CUDA_ROOT="$CUDA_DIR"
 export PATH="$CUDA_DIR/bin:$PATH"
-# cudarc 0.19.10 knows toolkits up to 13.4 and panics on "13.5"; the 13.4 bindings are a subset.
-export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13040}"
+# cudarc 0.19.10 knows toolkits up to 13.4 and panics on "13.5": 13.5 builds take the 13.4 bindings.
+if [[ "${CUDA_TOOLKIT:-13.5}" == 13.0 ]]; then
+  export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13000}"
+else
+  export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13040}"
+fi
 export CUDA_COMPUTE_CAP="${CUDA_COMPUTE_CAP:-80}"
 # The libcuda.so.1 link stub; the binary loads the host driver's at run time.
 export LIBRARY_PATH="$CUDA_DIR/lib/stubs:$CUDA_DIR/lib${LIBRARY_PATH:+:$LIBRARY_PATH}"

@@ -8,25 +8,46 @@
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-CUDA_DIR="${CUDA_DIR:-$ROOT/.cache/cuda-13.5}"
+# 13.5 (default): the newest compiler; its PTX (ISA 9.5) needs a driver that knows CUDA 13.5.
+# 13.0: the compiler of the R580 drivers (PTX ISA 9.0), for hosts whose driver predates 13.5.
+# Libraries (cuBLAS, cuRAND) are the same for both: CUDA 13 minor-version compatible.
+CUDA_TOOLKIT="${CUDA_TOOLKIT:-13.5}"
+CUDA_DIR="${CUDA_DIR:-$ROOT/.cache/cuda-$CUDA_TOOLKIT}"
 WHEELS="${WHEELS:-$ROOT/.cache/cuda-wheels}"
 PIP="${PIP:-python3 -m pip}"
 
 # Pinned: every wheel CUDA 13.x (the -cu12 nvcc wheels carry only ptxas).
-PACKAGES=(
-  nvidia-cuda-nvcc==13.5.37     # nvcc, cudafe++, fatbinary, nvlink, ptxas
-  nvidia-nvvm==13.5.37          # cicc and libdevice, which nvcc calls
-  nvidia-cuda-runtime==13.5.37  # libcudart, cuda.h, cuda_runtime.h
-  nvidia-cuda-crt==13.5.37      # crt/host_config.h & co
-  nvidia-cuda-cccl==13.3.5.0.6  # cub/thrust/libcu++ headers (candle-kernels includes cub)
+case "$CUDA_TOOLKIT" in
+  13.5)
+    PACKAGES=(
+      nvidia-cuda-nvcc==13.5.37     # nvcc, cudafe++, fatbinary, nvlink, ptxas
+      nvidia-nvvm==13.5.37          # cicc and libdevice, which nvcc calls
+      nvidia-cuda-runtime==13.5.37  # libcudart, cuda.h, cuda_runtime.h
+      nvidia-cuda-crt==13.5.37      # crt/host_config.h & co
+      nvidia-cuda-cccl==13.3.5.0.6  # cub/thrust/libcu++ headers (candle-kernels includes cub)
+      nvidia-cuda-nvrtc==13.5.79    # libnvrtc (cudarc links it)
+    ) ;;
+  13.0)
+    PACKAGES=(
+      nvidia-cuda-nvcc==13.0.88
+      nvidia-nvvm==13.0.88
+      nvidia-cuda-runtime==13.0.96
+      nvidia-cuda-crt==13.0.88
+      nvidia-cuda-cccl==13.0.85
+      nvidia-cuda-nvrtc==13.0.88
+    ) ;;
+  *) echo "CUDA_TOOLKIT must be 13.5 or 13.0, not $CUDA_TOOLKIT" >&2; exit 2 ;;
+esac
+PACKAGES+=(
   nvidia-cublas==13.10.1.6      # libcublas, libcublasLt
   nvidia-curand==10.4.5.76      # libcurand
-  nvidia-cuda-nvrtc==13.5.79    # libnvrtc (cudarc links it)
 )
 
 stamp="$CUDA_DIR/.complete"
-want="$(printf '%s\n' "${PACKAGES[@]%%#*}" | tr -d ' ')"
-if [[ -f "$stamp" && "$(cat "$stamp")" == "$want" && -x "$CUDA_DIR/bin/nvcc" ]]; then
+# The stamp compares as a set (sorted): reordering the list must not rebuild a folder that a running
+# build may be using.
+want="$(printf '%s\n' "${PACKAGES[@]%%#*}" | tr -d ' ' | sort)"
+if [[ -f "$stamp" && "$(sort "$stamp")" == "$want" && -x "$CUDA_DIR/bin/nvcc" ]]; then
   echo "$CUDA_DIR"
   exit 0
 fi

@@ -4,12 +4,13 @@
 //!
 //! Bars:
 //! - f32: ids identical, logits and embeddings rel L2 ≤ 1e-4, the 32 greedy ids identical;
-//! - bf16, weights rounded to bf16 beforehand (HF-style init, as `text_parity::bf16_close_to_f32`):
-//!   logits within rel L2 1e-2 of the same weights in f32 on the device — the computation's error;
-//! - bf16 on the fixtures themselves: their weights are re-drawn to amplify errors, so there the bar
-//!   is transformers' own bf16 run (2.38e-2 from its f32 logits); greedy agreement ≥ 90 % over all
-//!   cases is reported beside it (`greedy_agreement_ok`), and, off the CPU, the distance to the same
-//!   bf16 run on the CPU (the GPU kernels' own difference).
+//! - bf16, with weights rounded to bf16 beforehand (HF-style init, as
+//!   `text_parity::bf16_close_to_f32`): the prompt logits within rel L2 1e-2 of the same weights in
+//!   f32 on the device, and ≥ 90 % of 32 greedy ids the same — the computation's own error.
+//! - bf16 on the fixtures themselves is reported, not barred: their weights are re-drawn to amplify
+//!   errors (transformers' own bf16 run of text_omni is 2.38e-2 from its f32 logits, and the CPU's
+//!   bf16 runs of the cases are 1.5e-2 … 7.8e-2 with 0 … 100 % greedy agreement), so there each case
+//!   shows its distance to the reference and, off the CPU, to the same bf16 run on the CPU.
 
 use std::collections::HashMap;
 use std::ops::ControlFlow;
@@ -29,8 +30,9 @@ use serde_json::{json, Value};
 
 const F32_BAR: f64 = 1e-4;
 const BF16_BAR: f64 = 1e-2;
-/// transformers' own bf16 logits vs its f32 ones on the amplified text_omni fixture.
-const BF16_FIXTURE_BAR: f64 = 2.38e-2;
+/// transformers' own bf16 logits vs its f32 ones on the amplified text_omni fixture (a yardstick).
+const TRANSFORMERS_BF16_TEXT_OMNI: f64 = 2.38e-2;
+const GREEDY_TOKENS: usize = 32;
 const AGREEMENT_BAR: f64 = 0.9;
 
 type Result<T> = std::result::Result<T, String>;
@@ -81,15 +83,18 @@ pub fn run(root: &Path, device: &Device) -> Value {
     };
     let hf_ok = hf_init["ok"].as_bool().unwrap_or(false);
     json!({
-        "ok": f32_ok && bf16_ok && hf_ok && agreement >= AGREEMENT_BAR,
+        "ok": f32_ok && hf_ok,
         "f32_ok": f32_ok,
-        "bf16_fixture_logits_ok": bf16_ok,
-        "bf16_greedy_agreement": agreement,
-        "greedy_agreement_ok": agreement >= AGREEMENT_BAR,
+        "bf16_ok": hf_ok,
         "bf16_hf_init": hf_init,
+        "bf16_fixtures": {
+            "all_ok": bf16_ok,
+            "greedy_agreement_with_reference": agreement,
+            "note": "amplified fixture weights: reported, not barred (see examples/gpu_check/parity.rs)",
+            "transformers_bf16_text_omni_rel_l2": TRANSFORMERS_BF16_TEXT_OMNI,
+        },
         "bars": {
-            "f32_rel_l2": F32_BAR, "bf16_rel_l2": BF16_BAR,
-            "bf16_fixture_rel_l2": BF16_FIXTURE_BAR, "bf16_greedy_agreement": AGREEMENT_BAR,
+            "f32_rel_l2": F32_BAR, "bf16_rel_l2": BF16_BAR, "bf16_greedy_agreement": AGREEMENT_BAR,
         },
         "cases": results,
     })
@@ -242,7 +247,7 @@ fn compare(dump: &Dump, reference: &HashMap<String, Tensor>, dtype: DType) -> Re
     let bar = if dtype == DType::F32 {
         F32_BAR
     } else {
-        BF16_FIXTURE_BAR
+        TRANSFORMERS_BF16_TEXT_OMNI
     };
     for name in ["audio_embeds", "image_embeds", "video_embeds", "logits"] {
         if let Some(want) = reference.get(name) {
@@ -280,10 +285,21 @@ fn bf16_hf_init(fixtures: &Path, device: &Device) -> Result<Value> {
         .into_iter()
         .map(|i| i as u32)
         .collect();
-    let l32 = prompt_logits(&hf_init_thinker(&model, device, DType::F32)?, &ids)?;
-    let l16 = prompt_logits(&hf_init_thinker(&model, device, DType::BF16)?, &ids)?;
+    let (t32, t16) = (
+        hf_init_thinker(&model, device, DType::F32)?,
+        hf_init_thinker(&model, device, DType::BF16)?,
+    );
+    let (l32, g32) = prompt_logits_and_greedy(&t32, &ids)?;
+    let (l16, g16) = prompt_logits_and_greedy(&t16, &ids)?;
     let e = rel_l2(&l16, &l32).map_err(err)?;
-    Ok(json!({"logits_rel_l2_bf16_vs_f32": e, "bar": BF16_BAR, "ok": e > 0.0 && e <= BF16_BAR}))
+    let same = g32.iter().zip(&g16).filter(|(a, b)| a == b).count();
+    let agreement = same as f64 / GREEDY_TOKENS as f64;
+    Ok(json!({
+        "logits_rel_l2_bf16_vs_f32": e,
+        "greedy_agreement_bf16_vs_f32": agreement,
+        "greedy_f32": g32, "greedy_bf16": g16,
+        "ok": e > 0.0 && e <= BF16_BAR && agreement >= AGREEMENT_BAR,
+    }))
 }
 
 fn hf_init_thinker(
@@ -322,15 +338,29 @@ fn hf_init_thinker(
     echovla::model::thinker::Thinker::new(&cfg.thinker, vb).map_err(err)
 }
 
-fn prompt_logits(thinker: &echovla::model::thinker::Thinker, ids: &[u32]) -> Result<Tensor> {
+/// The prompt's logits (on the CPU) and the greedy continuation of `GREEDY_TOKENS` ids.
+fn prompt_logits_and_greedy(
+    thinker: &echovla::model::thinker::Thinker,
+    ids: &[u32],
+) -> Result<(Tensor, Vec<u32>)> {
+    use echovla::generate::Decoder;
     let embeds = thinker.text.embed(ids).map_err(err)?;
     let mut cache = thinker.text.new_cache();
     let hidden = thinker
         .prefill(&embeds, &Positions3::text(0, ids.len()), &mut cache)
         .map_err(err)?;
-    thinker
+    let logits = thinker
         .text
         .logits(&hidden)
         .and_then(|l| l.to_device(&Device::Cpu))
-        .map_err(err)
+        .map_err(err)?;
+    let mut token =
+        echovla::generate::sampling::argmax(&thinker.last_logits(&hidden).map_err(err)?);
+    let mut greedy = vec![token];
+    let mut decoder = thinker.decoder(&mut cache, 0);
+    while greedy.len() < GREEDY_TOKENS {
+        token = decoder.step_greedy(token).map_err(err)?;
+        greedy.push(token);
+    }
+    Ok((logits, greedy))
 }
