@@ -67,6 +67,9 @@ else
   export CUDARC_CUDA_VERSION="${CUDARC_CUDA_VERSION:-13040}"
 fi
 export CUDA_COMPUTE_CAP="${CUDA_COMPUTE_CAP:-80}"
+# cudaforge (candle-kernels' builder) compiles the 15 libmoe.a files on half the cores by default:
+# one at a time on 2 cores. All cores halve that phase.
+export CUDAFORGE_THREADS="${CUDAFORGE_THREADS:-$(nproc)}"
 # The libcuda.so.1 link stub; the binary loads the host driver's at run time.
 export LIBRARY_PATH="$CUDA_DIR/lib/stubs:$CUDA_DIR/lib${LIBRARY_PATH:+:$LIBRARY_PATH}"
 # $ORIGIN/lib (binary) and $ORIGIN/../lib (examples/) find the bundled libraries.

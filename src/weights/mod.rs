@@ -184,3 +184,51 @@ pub fn resolve_model(model: &str) -> Result<PathBuf, WeightsError> {
         searched: hf_cache::hub_dir().map(|d| d.display().to_string()),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_omni() -> Shards {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/models/tiny-omni");
+        Shards::open(&dir).expect("the tiny-omni fixture opens")
+    }
+
+    #[test]
+    fn thinker_bytes_count_the_thinker_at_the_chosen_dtype() {
+        let shards = tiny_omni();
+        let f32_bytes = thinker_bytes(&shards, "thinker.", DType::F32);
+        let bf16_bytes = thinker_bytes(&shards, "thinker.", DType::BF16);
+        assert!(f32_bytes > 0);
+        assert_eq!(
+            f32_bytes,
+            2 * bf16_bytes,
+            "every thinker tensor of the fixture is a float"
+        );
+        // The whole checkpoint (talker, token2wav) is more than the thinker the model reads.
+        assert!(thinker_bytes(&shards, "", DType::F32) > f32_bytes);
+        // The CPU is never refused: its shards are memory-mapped.
+        assert!(check_fits(&shards, "thinker.", DType::F32, &Device::Cpu).is_ok());
+    }
+
+    #[test]
+    fn the_fit_error_names_sizes_dtype_and_device() {
+        let e = WeightsError::DoesNotFit {
+            needed: 9 << 30,
+            free: 7 << 30,
+            total: 8 << 30,
+            dtype: DType::F32,
+            device: "NVIDIA GeForce RTX 3090".into(),
+        };
+        let msg = e.to_string();
+        for part in [
+            "9.00 GiB",
+            "F32",
+            "RTX 3090",
+            "7.00 GiB free of 8.00 GiB",
+            "--dtype bf16",
+        ] {
+            assert!(msg.contains(part), "{part:?} missing from {msg:?}");
+        }
+    }
+}
