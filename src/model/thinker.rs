@@ -173,6 +173,13 @@ impl crate::generate::Decoder for ThinkerDecoder<'_> {
             let logits = self.step(token)?;
             return Ok(crate::generate::sampling::argmax(&logits));
         }
+        self.step_argmax_on_device(token)
+    }
+}
+
+impl ThinkerDecoder<'_> {
+    /// Feeds `token`; the next token's argmax taken where the logits are, one id copied back.
+    pub(crate) fn step_argmax_on_device(&mut self, token: u32) -> Result<u32> {
         let embeds = self.thinker.text.embed(&[token])?;
         let pos = Positions3::text(self.cache.seq_len() as i64 + self.rope_delta, 1);
         let hidden = self.thinker.text.forward(&embeds, &pos, self.cache)?;

@@ -216,6 +216,34 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_device_argmax_step_picks_what_the_host_argmax_picks() {
+        use crate::generate::Decoder;
+        let p = Pipeline::demo(&Device::Cpu).unwrap();
+        let ids = p
+            .tokenizer
+            .encode("<|im_start|>user\nturn left<|im_end|>")
+            .unwrap();
+        let embeds = p.thinker.text.embed(&ids).unwrap();
+        let positions = crate::model::text::Positions3::text(0, ids.len());
+        let (mut host_cache, mut device_cache) =
+            (p.thinker.text.new_cache(), p.thinker.text.new_cache());
+        p.thinker
+            .prefill(&embeds, &positions, &mut host_cache)
+            .unwrap();
+        p.thinker
+            .prefill(&embeds, &positions, &mut device_cache)
+            .unwrap();
+        let mut host = p.thinker.decoder(&mut host_cache, 0);
+        let mut device = p.thinker.decoder(&mut device_cache, 0);
+        let (mut a, mut b) = (ids[ids.len() - 1], ids[ids.len() - 1]);
+        for _ in 0..8 {
+            a = crate::generate::sampling::argmax(&host.step(a).unwrap());
+            b = device.step_argmax_on_device(b).unwrap();
+            assert_eq!(a, b);
+        }
+    }
+
+    #[test]
     fn demo_builds_and_is_deterministic() {
         let a = Pipeline::demo(&Device::Cpu).unwrap();
         let ids = a
