@@ -53,8 +53,8 @@ fn open_cuda(spec: &str, ordinal: usize) -> Result<Device, DeviceError> {
     // Ask the driver first: "no device" and "no driver" read better than a failed context.
     let count = CudaContext::device_count().map_err(|e| {
         unavailable(format!(
-            "the CUDA driver does not answer ({e}); is an NVIDIA driver (R580+ for this CUDA 13 \
-             build) installed and a GPU visible (nvidia-smi)?"
+            "the CUDA driver does not answer ({e}); is an NVIDIA driver installed that is new \
+             enough for this CUDA 13 build (docs/cuda.md) and a GPU visible (nvidia-smi)?"
         ))
     })?;
     if ordinal >= count.max(0) as usize {
