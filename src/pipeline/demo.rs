@@ -13,7 +13,7 @@ use crate::model::thinker::Thinker;
 use crate::prompt::byte_level::byte_to_char;
 use crate::prompt::tokenizer::{SpecialTokenNames, Tokenizer};
 use crate::vision::{ImageProcessor, VideoProcessor};
-use crate::weights::random::RandomBackend;
+use crate::weights::random::{DeviceRandomBackend, RandomBackend};
 
 /// The model name every demo response carries.
 pub const DEMO_MODEL_NAME: &str = "echovla-demo-random-weights";
@@ -157,8 +157,37 @@ impl Pipeline {
         seed: u64,
         device: &Device,
     ) -> Result<Self, PipelineError> {
-        let dtype = DType::F32;
-        let vb = RandomBackend::var_builder(seed, dtype, device);
+        let vb = RandomBackend::var_builder(seed, DType::F32, device);
+        Self::from_random_var_builder(name, config, tokenizer, processors, vb)
+    }
+
+    /// As [`Pipeline::with_random_weights`] at `dtype`, the weights drawn on the device itself
+    /// ([`DeviceRandomBackend`]): a 3B-shaped model is built in seconds on a GPU where drawing on
+    /// the host and copying would take minutes. Not reproducible on the CPU.
+    pub fn with_device_random_weights(
+        name: &str,
+        config: &ModelConfig,
+        tokenizer: Tokenizer,
+        processors: Processors,
+        seed: u64,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self, PipelineError> {
+        let vb = DeviceRandomBackend::var_builder(seed, dtype, device)?;
+        let p = Self::from_random_var_builder(name, config, tokenizer, processors, vb)?;
+        // Drawn on this thread's stream; other threads (the engine's worker) use their own.
+        crate::device::synchronize(device)?;
+        Ok(p)
+    }
+
+    fn from_random_var_builder(
+        name: &str,
+        config: &ModelConfig,
+        tokenizer: Tokenizer,
+        processors: Processors,
+        vb: candle_nn::VarBuilder<'static>,
+    ) -> Result<Self, PipelineError> {
+        let (dtype, device) = (vb.dtype(), vb.device().clone());
         let thinker = Thinker::new(&config.thinker, vb)?;
         Ok(Self {
             name: name.to_string(),
@@ -168,7 +197,7 @@ impl Pipeline {
             tokenizer,
             processors,
             limits: RequestLimits::default(),
-            device: device.clone(),
+            device,
             dtype,
             plan_frame: Default::default(),
             plan_checks: Default::default(),
@@ -187,6 +216,34 @@ impl Pipeline {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_device_argmax_step_picks_what_the_host_argmax_picks() {
+        use crate::generate::Decoder;
+        let p = Pipeline::demo(&Device::Cpu).unwrap();
+        let ids = p
+            .tokenizer
+            .encode("<|im_start|>user\nturn left<|im_end|>")
+            .unwrap();
+        let embeds = p.thinker.text.embed(&ids).unwrap();
+        let positions = crate::model::text::Positions3::text(0, ids.len());
+        let (mut host_cache, mut device_cache) =
+            (p.thinker.text.new_cache(), p.thinker.text.new_cache());
+        p.thinker
+            .prefill(&embeds, &positions, &mut host_cache)
+            .unwrap();
+        p.thinker
+            .prefill(&embeds, &positions, &mut device_cache)
+            .unwrap();
+        let mut host = p.thinker.decoder(&mut host_cache, 0);
+        let mut device = p.thinker.decoder(&mut device_cache, 0);
+        let (mut a, mut b) = (ids[ids.len() - 1], ids[ids.len() - 1]);
+        for _ in 0..8 {
+            a = crate::generate::sampling::argmax(&host.step(a).unwrap());
+            b = device.step_argmax_on_device(b).unwrap();
+            assert_eq!(a, b);
+        }
+    }
 
     #[test]
     fn demo_builds_and_is_deterministic() {

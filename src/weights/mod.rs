@@ -86,6 +86,7 @@ impl Checkpoint {
             None => None,
         };
         let dtype = opts.dtype.unwrap_or_else(|| default_dtype(device));
+        check_fits(&shards, config.kind.weight_prefix(), dtype, device)?;
         let backend = CheckpointBackend::new(
             shards,
             config.kind.weight_prefix().to_string(),
@@ -125,6 +126,50 @@ impl Checkpoint {
     }
 }
 
+/// Bytes of the thinker's tensors (those under `prefix`) once converted to `dtype`: what the
+/// weights occupy on the device (float tensors take `dtype`'s size, others keep their own).
+pub fn thinker_bytes(shards: &Shards, prefix: &str, dtype: DType) -> u64 {
+    shards
+        .infos()
+        .into_iter()
+        .filter(|(name, _)| name.starts_with(prefix))
+        .map(|(_, info)| {
+            let n: usize = info.shape.iter().product();
+            let size = if shards::is_float(info.dtype) {
+                dtype.size_in_bytes()
+            } else {
+                info.dtype.bitsize().div_ceil(8)
+            };
+            (n * size) as u64
+        })
+        .sum()
+}
+
+/// On a GPU, refuses a checkpoint whose weights at `dtype` exceed the card's free memory (a clear
+/// error instead of an allocation failure halfway through the load). The CPU is not checked: there
+/// the shards are memory-mapped and the OS pages them.
+fn check_fits(
+    shards: &Shards,
+    prefix: &str,
+    dtype: DType,
+    device: &Device,
+) -> Result<(), WeightsError> {
+    let Some((free, total)) = crate::device::memory_info(device) else {
+        return Ok(());
+    };
+    let needed = thinker_bytes(shards, prefix, dtype);
+    if needed > free as u64 {
+        return Err(WeightsError::DoesNotFit {
+            needed,
+            free: free as u64,
+            total: total as u64,
+            dtype,
+            device: crate::device::name(device),
+        });
+    }
+    Ok(())
+}
+
 /// A local directory, or an `org/name` repo id resolved in the offline HF cache.
 pub fn resolve_model(model: &str) -> Result<PathBuf, WeightsError> {
     let path = Path::new(model);
@@ -138,4 +183,52 @@ pub fn resolve_model(model: &str) -> Result<PathBuf, WeightsError> {
         model: model.to_string(),
         searched: hf_cache::hub_dir().map(|d| d.display().to_string()),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_omni() -> Shards {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/models/tiny-omni");
+        Shards::open(&dir).expect("the tiny-omni fixture opens")
+    }
+
+    #[test]
+    fn thinker_bytes_count_the_thinker_at_the_chosen_dtype() {
+        let shards = tiny_omni();
+        let f32_bytes = thinker_bytes(&shards, "thinker.", DType::F32);
+        let bf16_bytes = thinker_bytes(&shards, "thinker.", DType::BF16);
+        assert!(f32_bytes > 0);
+        assert_eq!(
+            f32_bytes,
+            2 * bf16_bytes,
+            "every thinker tensor of the fixture is a float"
+        );
+        // The whole checkpoint (talker, token2wav) is more than the thinker the model reads.
+        assert!(thinker_bytes(&shards, "", DType::F32) > f32_bytes);
+        // The CPU is never refused: its shards are memory-mapped.
+        assert!(check_fits(&shards, "thinker.", DType::F32, &Device::Cpu).is_ok());
+    }
+
+    #[test]
+    fn the_fit_error_names_sizes_dtype_and_device() {
+        let e = WeightsError::DoesNotFit {
+            needed: 9 << 30,
+            free: 7 << 30,
+            total: 8 << 30,
+            dtype: DType::F32,
+            device: "NVIDIA GeForce RTX 3090".into(),
+        };
+        let msg = e.to_string();
+        for part in [
+            "9.00 GiB",
+            "F32",
+            "RTX 3090",
+            "7.00 GiB free of 8.00 GiB",
+            "--dtype bf16",
+        ] {
+            assert!(msg.contains(part), "{part:?} missing from {msg:?}");
+        }
+    }
 }
