@@ -1,0 +1,215 @@
+"""Train EchoVLA-mini from scratch on the synthetic CoT data; one seeded command.
+
+    python training/train.py --data /work/mini-data --out models/echovla-mini --run training/runs/main \
+        --steps 1400 --budget-min 48
+
+AdamW, linear warmup then cosine decay over --steps (the schedule is by step, so a run is reproducible;
+--budget-min is a wall-clock safety stop that ends training early and still saves and evaluates).
+Loss: cross-entropy on the answer tokens and the closing <|im_end|> only. At the end: save_pretrained
+(thinker-only HF layout, safetensors) + the processor files into --out, greedy-decode --val-n validation
+samples with transformers' generate, write RUN/metrics.json, RUN/loss.png, RUN/log.jsonl.
+"""
+
+import argparse
+import json
+import math
+import os
+import random
+import sys
+import time
+
+# Passive OpenMP waits: on a loaded 2-core machine spinning threads make elementwise ops ~50× slower.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+import build_model  # noqa: E402
+import data  # noqa: E402
+import metrics  # noqa: E402
+
+
+def read_jsonl(path):
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def preprocess(processor, root, rows, images):
+    items = []
+    for r in rows:
+        if r["image"] not in images:
+            pv, grid = data.image_inputs(processor, os.path.join(root, r["image"]))
+            images[r["image"]] = (pv.half(), grid)
+        pv, grid = images[r["image"]]
+        feats = data.audio_features(processor, data.load_wav(os.path.join(root, r["audio"])))
+        p = data.prompt_ids(processor, r.get("ego"), grid, feats.shape[1])
+        a = data.answer_ids(processor, r["target"])
+        items.append({"ids": p + a, "n_prompt": len(p), "pixel_values": pv, "grid": grid,
+                      "features": feats.half(), "prompt_ids": p})
+    return items
+
+
+def lr_at(step, steps, warmup, peak, floor=0.05):
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    u = min(1.0, (step - warmup) / max(1, steps - warmup))
+    return peak * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * u)))
+
+
+@torch.no_grad()
+def greedy(model, processor, item, max_new_tokens=170):
+    b = data.collate([{**item, "ids": item["prompt_ids"], "n_prompt": len(item["prompt_ids"])}],
+                     processor.tokenizer.pad_token_id)
+    b.pop("labels")
+    out = model.generate(**b, max_new_tokens=max_new_tokens, do_sample=False,
+                         eos_token_id=processor.tokenizer.convert_tokens_to_ids("<|im_end|>"),
+                         pad_token_id=processor.tokenizer.pad_token_id)
+    return processor.tokenizer.decode(out[0, b["input_ids"].shape[1]:], skip_special_tokens=True)
+
+
+def evaluate(model, processor, rows, items, n):
+    model.eval()
+    idx = list(range(len(rows)))[:n]
+    texts = [greedy(model, processor, items[i]) for i in idx]
+    model.train()
+    return metrics.score([rows[i] for i in idx], texts), [(rows[i]["token"], texts[k]) for k, i in enumerate(idx)]
+
+
+def plot_loss(log, path):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    steps = [e["step"] for e in log]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(steps, [e["loss"] for e in log], label="train loss (answer tokens)")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("cross-entropy")
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.plot(steps, [e["lr"] for e in log], color="tab:orange", alpha=0.5, label="lr")
+    ax2.set_ylabel("learning rate")
+    fig.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--steps", type=int, default=1400)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--lr", type=float, default=1.5e-3)
+    ap.add_argument("--warmup", type=int, default=60)
+    ap.add_argument("--weight-decay", type=float, default=0.01)
+    ap.add_argument("--budget-min", type=float, default=48.0)
+    ap.add_argument("--train-n", type=int, default=0, help="use only the first N training samples (0: all)")
+    ap.add_argument("--val-n", type=int, default=48)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+
+    t_start = time.time()
+    torch.set_num_threads(args.threads)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    os.makedirs(args.run, exist_ok=True)
+
+    model, processor = build_model.build(args.out, args.seed)
+    train_rows = read_jsonl(os.path.join(args.data, "train.jsonl"))
+    if args.train_n:
+        train_rows = train_rows[: args.train_n]
+    val_rows = read_jsonl(os.path.join(args.data, "val.jsonl"))
+    # validation: whole triples first, so the per-emotion figures share scenes
+    images = {}
+    train = preprocess(processor, args.data, train_rows, images)
+    val = preprocess(processor, args.data, val_rows[: args.val_n], images)
+    t_prep = time.time() - t_start
+    n_params = sum(p.numel() for p in model.parameters())
+    lens = [len(it["ids"]) for it in train]
+    print(f"{len(train)} train / {len(val)} val samples, {n_params / 1e6:.2f} M parameters, "
+          f"sequence {min(lens)}..{max(lens)} tokens (mean {np.mean(lens):.0f}), preprocessing {t_prep:.0f} s",
+          flush=True)
+
+    decay = [p for n, p in model.named_parameters() if p.dim() >= 2 and "embed" not in n]
+    no_decay = [p for n, p in model.named_parameters() if not (p.dim() >= 2 and "embed" not in n)]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
+    pad = processor.tokenizer.pad_token_id
+    rng = random.Random(args.seed)
+    order = []
+    log = []
+    model.train()
+    t_train = time.time()
+    step = 0
+    seen = 0
+    run_loss = None
+    logf = open(os.path.join(args.run, "log.jsonl"), "w")
+    while step < args.steps:
+        if time.time() - t_start > args.budget_min * 60:
+            print(f"wall-clock budget reached at step {step}", flush=True)
+            break
+        if len(order) < args.batch:
+            perm = list(range(len(train)))
+            rng.shuffle(perm)
+            order += perm
+        batch_idx, order = order[: args.batch], order[args.batch:]
+        b = data.collate([train[i] for i in batch_idx], pad)
+        labels = b.pop("labels")
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, args.steps, args.warmup, args.lr)
+        logits = model(**b, use_cache=False).logits
+        loss = torch.nn.functional.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(),
+                                                 labels[:, 1:].reshape(-1), ignore_index=data.IGNORE)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        seen += len(batch_idx)
+        run_loss = loss.item() if run_loss is None else 0.9 * run_loss + 0.1 * loss.item()
+        if step % 10 == 0 or step == 1:
+            e = {"step": step, "samples": seen, "loss": round(loss.item(), 5), "loss_ema": round(run_loss, 5),
+                 "grad_norm": round(float(gn), 4), "lr": opt.param_groups[0]["lr"],
+                 "elapsed_s": round(time.time() - t_start, 1),
+                 "s_per_sample": round((time.time() - t_train) / seen, 4)}
+            log.append(e)
+            logf.write(json.dumps(e) + "\n")
+            logf.flush()
+            print(json.dumps(e), flush=True)
+        if step % 300 == 0:
+            build_model.save(model, processor, args.out)
+    train_s = time.time() - t_train
+    model.generation_config.eos_token_id = processor.tokenizer.convert_tokens_to_ids("<|im_end|>")
+    model.generation_config.pad_token_id = pad
+    build_model.save(model, processor, args.out)
+    plot_loss(log, os.path.join(args.run, "loss.png"))
+
+    t_eval = time.time()
+    report, samples = evaluate(model, processor, val_rows, val, args.val_n)
+    eval_s = time.time() - t_eval
+    out = {
+        "args": vars(args), "parameters": n_params, "train_samples": len(train), "steps": step,
+        "samples_seen": seen, "epochs": round(seen / len(train), 3), "final_loss_ema": run_loss,
+        "preprocess_s": round(t_prep, 1), "train_s": round(train_s, 1), "val_decode_s": round(eval_s, 1),
+        "total_s": round(time.time() - t_start, 1), "torch": torch.__version__, "val": report,
+    }
+    with open(os.path.join(args.run, "metrics.json"), "w") as f:
+        json.dump(out, f, indent=2)
+    with open(os.path.join(args.run, "val_outputs.jsonl"), "w") as f:
+        for tok, text in samples:
+            f.write(json.dumps({"token": tok, "text": text}) + "\n")
+    print(json.dumps(report["all"], indent=1))
+    print(f"total {out['total_s']:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
