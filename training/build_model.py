@@ -6,7 +6,7 @@
   trained on the driving prompts and the CoT vocabulary of the synthetic world, followed by Qwen2.5-Omni's
   22 added tokens with Omni's names, in Omni's order (<|endoftext|>, <|im_start|>, <|im_end|>, <|AUDIO|>, …).
 - Processor: Qwen2_5OmniProcessor = Qwen2VL image processor (max_pixels MAX_PIXELS: a 448×252 camera frame
-  becomes 168×280 pixels, 12×20 patches, 60 image tokens) + Whisper features (128 mel bins) + the released
+  becomes 112×224 pixels, 8×16 patches, 32 image tokens) + Whisper features (128 mel bins) + the released
   Omni chat template.
 - Model: Qwen2_5OmniThinkerForConditionalGeneration from a small Qwen2_5OmniThinkerConfig (DIMS).
 """
@@ -40,7 +40,7 @@ import world  # noqa: E402
 from prompt import system_text, user_text  # noqa: E402
 
 MIN_PIXELS = 3136
-MAX_PIXELS = 50176  # 224×224: a 448×252 frame → 168×280 → 60 image tokens
+MAX_PIXELS = 31360  # 28·28·40: a 448×252 frame → 112×224 pixels, 8×16 patches, 32 image tokens
 BASE_VOCAB = 960    # trained BPE size (the corpus saturates below it); + 22 added tokens
 
 DIMS = {

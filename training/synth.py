@@ -66,8 +66,9 @@ def modulate(points, emotion):
     return [tuple(p) for p in json.loads(out)["waypoints"]]
 
 
-def draw_triple(split, index, seed, phrasing_override=None, voice_override=None):
-    """All random choices of one triple, from its own RNG."""
+def draw_triple(split, index, seed, **overrides):
+    """All random choices of one triple, from its own RNG; `overrides` replace drawn values afterwards
+    (hand-made samples: maneuver, scene, phrasing, voice, rate, pitch, ego_speed)."""
     rng = random.Random(f"{seed}/{split}/{index}")
     maneuver = rng.choice(world.MANEUVERS)
     scene = world.sample_scene(rng, maneuver)
@@ -75,20 +76,22 @@ def draw_triple(split, index, seed, phrasing_override=None, voice_override=None)
     phrasings = pool[world.TRAIN_PHRASINGS:] if split == "test" else pool[:world.TRAIN_PHRASINGS]
     voices = world.TEST_VOICES if split == "test" else world.TRAIN_VOICES
     with_ego = rng.random() < 0.75
-    return {
+    d = {
         "maneuver": maneuver, "scene": scene,
-        "phrasing": phrasing_override or rng.choice(phrasings),
-        "voice": voice_override or rng.choice(voices),
+        "phrasing": rng.choice(phrasings),
+        "voice": rng.choice(voices),
         "rate": rng.choice(world.RATES), "pitch": rng.choice(world.PITCHES),
         "ego_speed": rng.choice(world.EGO_SPEEDS) if with_ego else None,
         "img_seed": rng.randrange(2**31), "aug_seed": rng.randrange(2**31),
     }
+    d.update(overrides)
+    return d
 
 
 def make_triple(args):
     out, split, index, seed, overrides = args
     d = draw_triple(split, index, seed, **(overrides or {}))
-    base = f"{split}-{index:05d}"
+    base = f"{split}-{index:05d}" if isinstance(index, int) else f"{split}-{index}"
     sdir = os.path.join(out, split)
     img_rel = f"{split}/images/{base}.jpg"
     render.save_jpeg(os.path.join(out, img_rel), render.render(d["scene"], np.random.default_rng(d["img_seed"])))

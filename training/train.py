@@ -3,10 +3,12 @@
     python training/train.py --data /work/mini-data --out models/echovla-mini --run training/runs/main \
         --steps 1400 --budget-min 48
 
-AdamW, linear warmup then cosine decay over --steps (the schedule is by step, so a run is reproducible;
---budget-min is a wall-clock safety stop that ends training early and still saves and evaluates).
-Loss: cross-entropy on the answer tokens and the closing <|im_end|> only. At the end: save_pretrained
-(thinker-only HF layout, safetensors) + the processor files into --out, greedy-decode --val-n validation
+AdamW, linear warmup then cosine decay over --steps. --budget-min is a wall-clock limit for preprocessing +
+training: when the time runs out first, training stops, and the cosine has followed the elapsed fraction
+(see lr_at), so the run still ends annealed. Loss: cross-entropy on the answer tokens and the closing
+<|im_end|> only. The fixed prompt prefix (system prompt) runs once per batch (shared_prefix.py: the same
+forward and gradients, ~30 % less compute). At the end: save_pretrained (thinker-only HF layout,
+safetensors) + the processor files into --out, greedy-decode --val-n validation
 samples with transformers' generate, write RUN/metrics.json, RUN/loss.png, RUN/log.jsonl.
 """
 
@@ -29,6 +31,7 @@ sys.path.insert(0, HERE)
 import build_model  # noqa: E402
 import data  # noqa: E402
 import metrics  # noqa: E402
+import shared_prefix  # noqa: E402
 
 
 def read_jsonl(path):
@@ -51,10 +54,14 @@ def preprocess(processor, root, rows, images):
     return items
 
 
-def lr_at(step, steps, warmup, peak, floor=0.05):
+def lr_at(step, steps, warmup, peak, time_frac=0.0, floor=0.05):
+    """Linear warmup, then cosine to floor·peak. Progress is the further along of step/steps and the spent
+    fraction of the wall-clock budget, so a run that a slow machine stops early still ends annealed (a run
+    that reaches --steps first is bit-reproducible)."""
     if step < warmup:
         return peak * (step + 1) / warmup
-    u = min(1.0, (step - warmup) / max(1, steps - warmup))
+    u = max((step - warmup) / max(1, steps - warmup), time_frac)
+    u = min(1.0, u)
     return peak * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * u)))
 
 
@@ -129,9 +136,15 @@ def main():
         train_rows = train_rows[: args.train_n]
     val_rows = read_jsonl(os.path.join(args.data, "val.jsonl"))
     # validation: whole triples first, so the per-emotion figures share scenes
-    images = {}
-    train = preprocess(processor, args.data, train_rows, images)
-    val = preprocess(processor, args.data, val_rows[: args.val_n], images)
+    cache = os.path.join(args.data, f"cache-{build_model.MAX_PIXELS}-{len(train_rows)}.pt")
+    if os.path.exists(cache):
+        train, val = torch.load(cache)
+    else:
+        images = {}
+        train = preprocess(processor, args.data, train_rows, images)
+        val = preprocess(processor, args.data, val_rows, images)
+        torch.save((train, val), cache)
+    val = val[: args.val_n]
     t_prep = time.time() - t_start
     n_params = sum(p.numel() for p in model.parameters())
     lens = [len(it["ids"]) for it in train]
@@ -144,11 +157,13 @@ def main():
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
     pad = processor.tokenizer.pad_token_id
+    vision_bos = processor.tokenizer.convert_tokens_to_ids("<|vision_bos|>")
     rng = random.Random(args.seed)
     order = []
     log = []
     model.train()
     t_train = time.time()
+    budget_train_s = args.budget_min * 60 - (t_train - t_start)
     step = 0
     seen = 0
     run_loss = None
@@ -165,8 +180,10 @@ def main():
         b = data.collate([train[i] for i in batch_idx], pad)
         labels = b.pop("labels")
         for g in opt.param_groups:
-            g["lr"] = lr_at(step, args.steps, args.warmup, args.lr)
-        logits = model(**b, use_cache=False).logits
+            g["lr"] = lr_at(step, args.steps, args.warmup, args.lr, (time.time() - t_train) / budget_train_s)
+        P = shared_prefix.common_prefix_len([train[i] for i in batch_idx], vision_bos)
+        logits = shared_prefix.forward_logits(model, b, P)
+        labels = labels[:, P:]
         loss = torch.nn.functional.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(),
                                                  labels[:, 1:].reshape(-1), ignore_index=data.IGNORE)
         opt.zero_grad(set_to_none=True)
