@@ -7,7 +7,8 @@
    by a fixed rule: for each role (a left turn triple — normal, urgent, hesitant of the same scene and
    command —, a right turn, a stop, a go-straight, a lane change to the left, a pull-over), the first test
    sample (in manifest order) with that ground truth whose greedy plan by the shipped model (transformers)
-   has the right meta action. The model's transformers output is stored beside the ground truth, so a Rust
+   has the right meta action (if none of the first MAX_TRIES has, the first one, flagged
+   model_meta_action_ok: false). The model's transformers output is stored beside the ground truth, so a Rust
    test can also compare text. samples.jsonl: token, image, audio, ego?, emotion, meta_action, command,
    trajectory (GT), arousal (acoustic), hf_text (the model's greedy answer under transformers), role.
 2. models/echovla-mini/examples/: one camera frame + an urgent "turn left" WAV (a train-split voice, a new scene).
@@ -41,6 +42,7 @@ UNSEEN = [
     ("Let's go a bit quicker.", "speed_up", {"intersection_m": None, "light": "none", "lead_m": None}, 6.0, "en-us+m6"),
 ]
 
+MAX_TRIES = 6
 ROLES = [
     ("left_turn", lambda r: r["meta_action"].startswith("turn left"), 3),
     ("right_turn", lambda r: r["meta_action"].startswith("turn right"), 1),
@@ -75,17 +77,23 @@ def fixtures(model, proc, root, out):
     os.makedirs(out, exist_ok=True)
     chosen = []
     for role, want, size in ROLES:
+        first = None
+        tried = 0
         for i in range(0, len(rows), 3):
             triple = rows[i:i + 3]
             if not want(triple[0]):
                 continue
-            if role == "left_turn" and triple[0]["scene"]["lead_m"] is not None:
-                continue
             group = triple if size == 3 else triple[:1]
             texts = [plan_text(model, proc, root, r) for r in group]
-            if all(metrics.parse(t)["meta_action"] == r["meta_action"] for t, r in zip(texts, group)):
-                chosen += [copy_sample(r, root, out, role, t) for r, t in zip(group, texts)]
-                print(role, [r["token"] for r in group], flush=True)
+            first = first or (group, texts)
+            tried += 1
+            ok = all(metrics.parse(t)["meta_action"] == r["meta_action"] for t, r in zip(texts, group))
+            if ok or tried == MAX_TRIES:
+                if not ok:  # none of the first MAX_TRIES: keep the first, flagged
+                    group, texts = first
+                chosen += [{**copy_sample(r, root, out, role, t), "model_meta_action_ok": ok}
+                           for r, t in zip(group, texts)]
+                print(role, [r["token"] for r in group], "ok" if ok else "model wrong", flush=True)
                 break
     with open(os.path.join(out, "samples.jsonl"), "w") as f:
         for c in chosen:

@@ -25,8 +25,10 @@ def common_prefix_len(items, stop_id):
     return n
 
 
-def forward_logits(model, b, prefix_len):
-    """Logits [B, T - prefix_len, V] of positions prefix_len..T-1 (b: data.collate's batch, labels popped)."""
+def forward_logits(model, b, prefix_len, pooled=None):
+    """Logits [B, T - prefix_len, V] of positions prefix_len..T-1 (b: data.collate's batch, labels popped).
+    With `pooled` (a dict), also puts there the per-sample mean of the audio and of the image embeddings
+    (for the auxiliary heads of train.py)."""
     inner = model.model
     ids, attn = b["input_ids"], b["attention_mask"]
     B, T = ids.shape
@@ -50,6 +52,11 @@ def forward_logits(model, b, prefix_len):
     image = torch.cat(inner.get_image_features(b["pixel_values"], b["image_grid_thw"], return_dict=True).pooler_output)
     imask = (sfx == model.config.image_token_index).unsqueeze(-1).expand_as(emb)
     emb = emb.masked_scatter(imask, image.to(emb.dtype))
+    if pooled is not None:
+        n_audio = (sfx == model.config.audio_token_index).sum(-1).tolist()
+        pooled["audio"] = torch.stack([a.mean(0) for a in audio.split(n_audio)])
+        n_image = (sfx == model.config.image_token_index).sum(-1).tolist()
+        pooled["image"] = torch.stack([a.mean(0) for a in image.split(n_image)])
     out = lm(inputs_embeds=emb, position_ids=pos[:, :, P:], attention_mask=attn, cache=cache, use_cache=True,
              return_dict=True)
     return model.lm_head(out.last_hidden_state)

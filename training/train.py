@@ -34,6 +34,24 @@ import metrics  # noqa: E402
 import shared_prefix  # noqa: E402
 
 
+# Auxiliary heads (training only, not in the checkpoint): the towers start from random weights and the
+# decoder's loss reaches them only through attention, which a 2-core hour does not wait for. A linear head
+# on the mean audio embedding predicts the command and the emotion, one on the mean image embedding the
+# scene facts; their cross-entropy is added to the loss (weight --aux).
+AUX_AUDIO = [("maneuver", None), ("emotion", ["normal", "urgent", "hesitant"])]
+AUX_IMAGE = [("intersection_m", [None, 6.0, 10.0, 14.0]), ("light", ["none", "green", "red"]),
+             ("lead_m", [None, 12.0, 20.0, 30.0])]
+
+
+def aux_labels(row):
+    import world
+    return {"maneuver": world.MANEUVERS.index(row["maneuver"]),
+            "emotion": ["normal", "urgent", "hesitant"].index(row["emotion"]),
+            "intersection_m": AUX_IMAGE[0][1].index(row["scene"]["intersection_m"]),
+            "light": AUX_IMAGE[1][1].index(row["scene"]["light"]),
+            "lead_m": AUX_IMAGE[2][1].index(row["scene"]["lead_m"])}
+
+
 def read_jsonl(path):
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
@@ -119,6 +137,7 @@ def main():
     ap.add_argument("--budget-min", type=float, default=48.0)
     ap.add_argument("--train-n", type=int, default=0, help="use only the first N training samples (0: all)")
     ap.add_argument("--val-n", type=int, default=48)
+    ap.add_argument("--aux", type=float, default=1.0, help="weight of the auxiliary tower losses (0: off)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -152,7 +171,12 @@ def main():
           f"sequence {min(lens)}..{max(lens)} tokens (mean {np.mean(lens):.0f}), preprocessing {t_prep:.0f} s",
           flush=True)
 
-    decay = [p for n, p in model.named_parameters() if p.dim() >= 2 and "embed" not in n]
+    for it, r in zip(train, train_rows):
+        it["aux"] = aux_labels(r)
+    hidden = model.config.text_config.hidden_size
+    heads = torch.nn.ModuleDict({"audio": torch.nn.Linear(hidden, len(__import__("world").MANEUVERS) + 3),
+                                 "image": torch.nn.Linear(hidden, 4 + 3 + 4)})
+    decay = [p for n, p in model.named_parameters() if p.dim() >= 2 and "embed" not in n] + list(heads.parameters())
     no_decay = [p for n, p in model.named_parameters() if not (p.dim() >= 2 and "embed" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.98), eps=1e-8)
@@ -167,6 +191,7 @@ def main():
     step = 0
     seen = 0
     run_loss = None
+    aux_ema = {}
     logf = open(os.path.join(args.run, "log.jsonl"), "w")
     while step < args.steps:
         if time.time() - t_start > args.budget_min * 60:
@@ -182,19 +207,34 @@ def main():
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args.steps, args.warmup, args.lr, (time.time() - t_train) / budget_train_s)
         P = shared_prefix.common_prefix_len([train[i] for i in batch_idx], vision_bos)
-        logits = shared_prefix.forward_logits(model, b, P)
+        pooled = {}
+        logits = shared_prefix.forward_logits(model, b, P, pooled)
         labels = labels[:, P:]
-        loss = torch.nn.functional.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(),
-                                                 labels[:, 1:].reshape(-1), ignore_index=data.IGNORE)
+        ce = torch.nn.functional.cross_entropy
+        lm_loss = ce(logits[:, :-1].reshape(-1, logits.shape[-1]).float(), labels[:, 1:].reshape(-1),
+                     ignore_index=data.IGNORE)
+        aux_loss = torch.zeros(())
+        if args.aux > 0:
+            y = {k: torch.tensor([train[i]["aux"][k] for i in batch_idx]) for k in train[batch_idx[0]]["aux"]}
+            a = heads["audio"](pooled["audio"])
+            im = heads["image"](pooled["image"])
+            nm = len(__import__("world").MANEUVERS)
+            parts = {"maneuver": ce(a[:, :nm], y["maneuver"]), "emotion": ce(a[:, nm:], y["emotion"]),
+                     "intersection": ce(im[:, :4], y["intersection_m"]), "light": ce(im[:, 4:7], y["light"]),
+                     "lead": ce(im[:, 7:], y["lead_m"])}
+            aux_loss = sum(parts.values())
+            aux_ema = {k: v.item() if k not in aux_ema else 0.9 * aux_ema[k] + 0.1 * v.item() for k, v in parts.items()}
+        loss = lm_loss + args.aux * aux_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        gn = torch.nn.utils.clip_grad_norm_(list(model.parameters()) + list(heads.parameters()), 1.0)
         opt.step()
         step += 1
         seen += len(batch_idx)
-        run_loss = loss.item() if run_loss is None else 0.9 * run_loss + 0.1 * loss.item()
+        run_loss = lm_loss.item() if run_loss is None else 0.9 * run_loss + 0.1 * lm_loss.item()
         if step % 10 == 0 or step == 1:
-            e = {"step": step, "samples": seen, "loss": round(loss.item(), 5), "loss_ema": round(run_loss, 5),
+            e = {"step": step, "samples": seen, "loss": round(lm_loss.item(), 5), "loss_ema": round(run_loss, 5),
+                 "aux_loss": round(aux_loss.item(), 4), "aux_ema": {k: round(v, 3) for k, v in aux_ema.items()},
                  "grad_norm": round(float(gn), 4), "lr": opt.param_groups[0]["lr"],
                  "elapsed_s": round(time.time() - t_start, 1),
                  "s_per_sample": round((time.time() - t_train) / seen, 4)}
