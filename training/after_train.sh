@@ -8,7 +8,7 @@ DATA=${DATA:-/work/mini-data}
 PY=${PY:-/work/pyenv/bin/python}
 PORT=${PORT:-8093}
 $PY training/check_prompt.py --model models/echovla-mini --data "$DATA" --split test --n 3 2>/dev/null | tee "$RUN/check_prompt.txt"
-target/release/echovla serve --model models/echovla-mini --host 127.0.0.1 --port "$PORT" 2> "$RUN/serve.log" &
+target/release/echovla serve --model models/echovla-mini --host 127.0.0.1 --port "$PORT" 2> /tmp/echovla-mini-serve.log &
 SERVER=$!
 trap 'kill $SERVER 2>/dev/null || true' EXIT
 until curl -sf "http://127.0.0.1:$PORT/ready" > /dev/null; do sleep 1; done

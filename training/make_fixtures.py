@@ -72,11 +72,19 @@ def copy_sample(row, root, out, role, text):
     return keep
 
 
-def fixtures(model, proc, root, out):
-    rows = train.read_jsonl(os.path.join(root, "test.jsonl"))
+# Validation split (held out too, but training phrasings and voices): turns the shipped model gets right,
+# so the Rust tests can check "a left turn ends left" on the model where the test-split turns fail.
+ROLES_VAL = [
+    ("left_turn_val", lambda r: r["meta_action"].startswith("turn left"), 1),
+    ("right_turn_val", lambda r: r["meta_action"].startswith("turn right"), 1),
+]
+
+
+def fixtures(model, proc, root, out, split="test", roles=None, append=False):
+    rows = train.read_jsonl(os.path.join(root, f"{split}.jsonl"))
     os.makedirs(out, exist_ok=True)
     chosen = []
-    for role, want, size in ROLES:
+    for role, want, size in roles or ROLES:
         first = None
         tried = 0
         for i in range(0, len(rows), 3):
@@ -89,13 +97,15 @@ def fixtures(model, proc, root, out):
             tried += 1
             ok = all(metrics.parse(t)["meta_action"] == r["meta_action"] for t, r in zip(texts, group))
             if ok or tried == MAX_TRIES:
-                if not ok:  # none of the first MAX_TRIES: keep the first, flagged
-                    group, texts = first
-                chosen += [{**copy_sample(r, root, out, role, t), "model_meta_action_ok": ok}
-                           for r, t in zip(group, texts)]
-                print(role, [r["token"] for r in group], "ok" if ok else "model wrong", flush=True)
                 break
-    with open(os.path.join(out, "samples.jsonl"), "w") as f:
+        if first is None:
+            print(role, "no test sample has this ground truth", flush=True)
+            continue
+        if not ok:  # none of the first MAX_TRIES (or of all candidates): keep the first, flagged
+            group, texts = first
+        chosen += [{**copy_sample(r, root, out, role, t), "model_meta_action_ok": ok} for r, t in zip(group, texts)]
+        print(role, [r["token"] for r in group], "ok" if ok else "model wrong", flush=True)
+    with open(os.path.join(out, "samples.jsonl"), "a" if append else "w") as f:
         for c in chosen:
             f.write(json.dumps(c) + "\n")
     return chosen
@@ -162,6 +172,7 @@ def main():
             os.makedirs(os.path.join(a.tmp, sub, d), exist_ok=True)
     example(a.tmp, a.examples)
     fixtures(model, proc, a.data, a.fixtures)
+    fixtures(model, proc, a.data, a.fixtures, "val", ROLES_VAL, append=True)
     unseen(model, proc, a.tmp, a.unseen_out)
 
 

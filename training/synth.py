@@ -44,14 +44,14 @@ def speak(text, voice, rate, pitch, out_wav):
     with tempfile.TemporaryDirectory() as tmp:
         raw = os.path.join(tmp, "raw.wav")
         run(["espeak-ng", "-v", voice, "-s", str(rate), "-p", str(pitch), "-w", raw, text])
-        run(["sox", raw, "-r", "16000", "-c", "1", "-b", "16", out_wav, "pad", "0.15", "0.15"])
+        run(["sox", "-D", raw, "-r", "16000", "-c", "1", "-b", "16", out_wav, "pad", "0.15", "0.15"])
 
 
 def augment(src, emotion, seed, out_wav):
     with tempfile.TemporaryDirectory() as tmp:
         f32 = os.path.join(tmp, "v.wav")
         run([ECHOVLA, "augment", "--audio", src, "--emotion", emotion, "--seed", str(seed), "--out", f32])
-        run(["sox", f32, "-r", "16000", "-c", "1", "-b", "16", out_wav])
+        run(["sox", "-D", f32, "-r", "16000", "-c", "1", "-b", "16", out_wav])
 
 
 def arousal(wav):
