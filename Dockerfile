@@ -17,8 +17,8 @@ RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates
 COPY --from=build /src/target/release/echovla /usr/local/bin/echovla
 COPY models /opt/echovla/models
 USER 10001:10001
-# Mount a checkpoint at /model and add `--model /model`; without it the built-in demo model
-# (random weights) answers.
+# Mount a checkpoint at /model and add `--model /model`; without it the bundled EchoVLA-mini
+# (/opt/echovla/models/echovla-mini, synthetic-world only) answers; `--model demo` is the random one.
 VOLUME ["/model"]
 EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=120s --retries=3 \
