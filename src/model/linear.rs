@@ -9,8 +9,9 @@
 use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-/// Up to this many input rows take the GEMV path; each weight row is read once for all of them.
-pub const GEMV_MAX_ROWS: usize = 4;
+/// Up to this many input rows take the GEMV path (a batched decode step of the default
+/// `--max-batch-size`); each weight row is read once for all of them.
+pub const GEMV_MAX_ROWS: usize = 8;
 /// Outputs per parallel task: a few hundred KB of weights, enough to amortise the scheduling.
 const OUTPUTS_PER_TASK: usize = 64;
 
