@@ -11,11 +11,7 @@ use echovla::model::text::Positions3;
 
 #[path = "support/mid.rs"]
 mod mid;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+use mid::median;
 
 fn main() {
     let reps: usize = std::env::args()

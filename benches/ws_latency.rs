@@ -18,7 +18,7 @@ use tokio_tungstenite::tungstenite::Message;
 
 #[path = "support/mid.rs"]
 mod mid;
-use mid::{root, MidServer};
+use mid::{median, root, MidServer};
 
 /// A 448×252 camera frame (16:9; 144 image tokens).
 fn camera_jpeg() -> Vec<u8> {
@@ -157,11 +157,6 @@ async fn streamed(base: &str, image: &[u8], wav: &[u8], id: &str) -> Streamed {
             _ => {}
         }
     }
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
 }
 
 fn range(v: &[f64]) -> String {

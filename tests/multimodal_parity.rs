@@ -7,7 +7,7 @@ mod common;
 use std::ops::ControlFlow;
 
 use candle_core::{Device, Tensor};
-use common::{fixture, reference, rel_l2};
+use common::{fixture, reference, rel_l2, tiny_omni};
 use echovla::dump::Dump;
 use echovla::pipeline::request::{read_conversation_media, RequestOptions};
 use echovla::pipeline::{GenerateOptions, Pipeline};
@@ -68,15 +68,6 @@ fn run_case(p: &Pipeline, case: &str) {
             assert!(err < 1e-4, "{case}: {name} rel L2 {err:e}");
         }
     }
-}
-
-fn tiny_omni() -> Pipeline {
-    Pipeline::load(
-        fixture("models/tiny-omni").to_str().unwrap(),
-        &Device::Cpu,
-        &LoadOptions::default(),
-    )
-    .unwrap()
 }
 
 #[test]

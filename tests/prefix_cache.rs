@@ -6,22 +6,12 @@ mod common;
 
 use std::ops::ControlFlow;
 
-use candle_core::{Device, Tensor};
-use common::{fixture, reference};
+use candle_core::Tensor;
+use common::{fixture, reference, tiny_omni};
 use echovla::pipeline::prefix_cache::PrefixCache;
 use echovla::pipeline::request::{read_conversation_media, Conversation, RequestOptions};
 use echovla::pipeline::{GenerateOptions, GenerateOutput, Pipeline};
 use echovla::prompt::conversation_file;
-use echovla::weights::LoadOptions;
-
-fn tiny_omni() -> Pipeline {
-    Pipeline::load(
-        fixture("models/tiny-omni").to_str().unwrap(),
-        &Device::Cpu,
-        &LoadOptions::default(),
-    )
-    .unwrap()
-}
 
 /// The image + audio + text case, optionally with another audio clip.
 fn conversation(audio: Option<&str>) -> Conversation {

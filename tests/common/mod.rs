@@ -16,6 +16,16 @@ pub fn fixture(rel: &str) -> PathBuf {
         .join(rel)
 }
 
+/// The tiny full-Omni fixture checkpoint, loaded in f32 on the CPU.
+pub fn tiny_omni() -> echovla::pipeline::Pipeline {
+    echovla::pipeline::Pipeline::load(
+        fixture("models/tiny-omni").to_str().expect("a UTF-8 path"),
+        &Device::Cpu,
+        &echovla::weights::LoadOptions::default(),
+    )
+    .expect("the tiny-omni fixture loads")
+}
+
 /// Loads a reference safetensors file written by the fixture generator.
 pub fn reference(rel: &str) -> HashMap<String, Tensor> {
     let path = fixture(rel);
