@@ -94,6 +94,9 @@ pub struct ServeArgs {
     /// Allow browsers on this origin (repeatable; `*` for any). CORS is off without it.
     #[arg(long = "cors-origin")]
     pub cors_origins: Vec<String>,
+    /// Do not serve the playground page at `/` (an API-only server).
+    #[arg(long)]
+    pub no_playground: bool,
     /// Log lines as JSON objects instead of text.
     #[arg(long)]
     pub log_json: bool,
@@ -133,6 +136,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         ws: args.ws.limits()?,
         api_key: ApiKey::new(args.api_key.as_deref()),
         cors_origins: args.cors_origins.clone(),
+        playground: !args.no_playground,
     };
     // A bad origin is a startup error, not a silently open or closed server.
     crate::server::auth::cors_layer(&config.cors_origins)?;

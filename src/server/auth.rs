@@ -1,5 +1,8 @@
-//! Optional API key (`--api-key` / `ECHOVLA_API_KEY`): every route but `/health` — the WebSocket
-//! upgrade of `/v1/stream` included — needs `Authorization: Bearer <key>`, else 401. The key is
+//! Optional API key (`--api-key` / `ECHOVLA_API_KEY`): every route but `/health` and the playground's
+//! files — the WebSocket upgrade of `/v1/stream` included — needs `Authorization: Bearer <key>`,
+//! else 401. Browsers cannot set headers on a WebSocket, so the upgrade may instead offer the
+//! subprotocols `echovla, bearer.<key>` (as Kubernetes' API server takes a token); the server picks
+//! `echovla`. The key is
 //! compared in constant time, so response timing does not reveal how much of a guess was right.
 //! CORS is off unless origins are configured (`--cors-origin`).
 
@@ -16,6 +19,8 @@ use super::error::{ApiError, ErrorKind};
 
 /// The routes a load balancer or orchestrator probes without credentials.
 const OPEN_PATHS: [&str; 1] = ["/health"];
+/// The route whose clients may carry the key in a subprotocol.
+const WEBSOCKET_PATH: &str = "/v1/stream";
 
 /// The configured key, if any.
 #[derive(Clone, Default)]
@@ -50,16 +55,34 @@ impl ApiKey {
         let Some(expected) = &self.0 else {
             return true;
         };
-        let Some(token) = authorization
+        authorization
             .and_then(|v| v.to_str().ok())
             .and_then(bearer_token)
+            .is_some_and(|token| same_key(token, expected))
+    }
+
+    /// Whether a `Sec-WebSocket-Protocol` header offers `bearer.<this key>`.
+    fn accepts_subprotocol(&self, protocols: Option<&HeaderValue>) -> bool {
+        let (Some(expected), Some(protocols)) = (&self.0, protocols.and_then(|v| v.to_str().ok()))
         else {
             return false;
         };
-        // `ct_eq` on slices of different lengths is false without comparing contents; the length
-        // of the key is all that can leak.
-        bool::from(token.as_bytes().ct_eq(expected))
+        protocols
+            .split(',')
+            .filter_map(|p| p.trim().strip_prefix(SUBPROTOCOL_KEY_PREFIX))
+            .any(|token| same_key(token, expected))
     }
+}
+
+/// The subprotocol a WebSocket client names itself by (selected when offered).
+pub const SUBPROTOCOL: &str = "echovla";
+/// The prefix of the subprotocol that carries the key.
+const SUBPROTOCOL_KEY_PREFIX: &str = "bearer.";
+
+/// `ct_eq` on slices of different lengths is false without comparing contents; the length of the
+/// key is all that can leak.
+fn same_key(token: &str, expected: &[u8]) -> bool {
+    bool::from(token.as_bytes().ct_eq(expected))
 }
 
 /// The token of `Bearer <token>` (the scheme is case-insensitive, as RFC 7235 has it).
@@ -73,8 +96,13 @@ fn bearer_token(value: &str) -> Option<&str> {
 
 /// The middleware: 401 JSON (with `WWW-Authenticate: Bearer`) unless the key is right.
 pub async fn require_key(State(key): State<ApiKey>, request: Request, next: Next) -> Response {
-    if OPEN_PATHS.contains(&request.uri().path())
-        || key.accepts(request.headers().get(header::AUTHORIZATION))
+    let path = request.uri().path();
+    let headers = request.headers();
+    if OPEN_PATHS.contains(&path)
+        || super::playground::is_page_path(path)
+        || key.accepts(headers.get(header::AUTHORIZATION))
+        || (path == WEBSOCKET_PATH
+            && key.accepts_subprotocol(headers.get(header::SEC_WEBSOCKET_PROTOCOL)))
     {
         return next.run(request).await;
     }
@@ -148,6 +176,29 @@ mod tests {
         // No key configured (or an empty one): everything passes.
         assert!(ApiKey::new(None).accepts(None));
         assert!(!ApiKey::new(Some("")).is_set());
+    }
+
+    #[test]
+    fn websocket_subprotocol_carries_the_key() {
+        let key = ApiKey::new(Some("s3cret"));
+        let header = |v: &str| HeaderValue::from_str(v).ok();
+        assert!(key.accepts_subprotocol(header("echovla, bearer.s3cret").as_ref()));
+        assert!(key.accepts_subprotocol(header("bearer.s3cret").as_ref()));
+        for wrong in [
+            "echovla",
+            "echovla, bearer.s3cre",
+            "bearer s3cret",
+            "s3cret",
+            "",
+        ] {
+            assert!(
+                !key.accepts_subprotocol(header(wrong).as_ref()),
+                "{wrong:?}"
+            );
+        }
+        assert!(!key.accepts_subprotocol(None));
+        // Without a key the subprotocol grants nothing (and nothing is needed).
+        assert!(!ApiKey::new(None).accepts_subprotocol(header("bearer.x").as_ref()));
     }
 
     #[test]

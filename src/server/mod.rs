@@ -16,6 +16,7 @@ mod meta_api;
 pub mod metrics;
 pub mod openai;
 mod plan_api;
+pub mod playground;
 mod request_id;
 pub mod shutdown;
 mod sse;
@@ -55,6 +56,8 @@ pub struct ServerConfig {
     pub api_key: ApiKey,
     /// Origins browsers may call from; empty: no CORS headers (browsers refuse cross-origin calls).
     pub cors_origins: Vec<String>,
+    /// Serve the playground page at `/` (`--no-playground` turns it off).
+    pub playground: bool,
 }
 
 impl Default for ServerConfig {
@@ -67,6 +70,7 @@ impl Default for ServerConfig {
             ws: ws::WsLimits::default(),
             api_key: ApiKey::default(),
             cors_origins: Vec::new(),
+            playground: true,
         }
     }
 }
@@ -82,6 +86,7 @@ pub struct AppState {
     started_unix: u64,
     api_key: ApiKey,
     cors_origins: Arc<[String]>,
+    playground: bool,
 }
 
 impl AppState {
@@ -122,6 +127,7 @@ impl Server {
                 started_unix: unix_now(),
                 api_key: config.api_key,
                 cors_origins: config.cors_origins.into(),
+                playground: config.playground,
             },
             drain_timeout: config.drain_timeout,
         }
@@ -206,7 +212,14 @@ pub fn router(state: AppState) -> Router {
         tracing::error!(error = %e, "CORS disabled");
         None
     });
-    let api = Router::new()
+    let page = if state.playground {
+        Router::new()
+            .route("/", get(playground::index))
+            .route("/playground/{name}", get(playground::asset))
+    } else {
+        Router::new()
+    };
+    let api = page
         .route("/v1/plan", post(plan_api::handle))
         .route("/v1/chat/completions", post(chat_api::handle))
         .route("/v1/stream", get(ws::handle))

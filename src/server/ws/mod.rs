@@ -70,6 +70,7 @@ pub async fn handle(State(app): State<AppState>, upgrade: WebSocketUpgrade) -> R
     let cap = app.ws.limits.transport_max_bytes();
     let slot = app.ws.acquire();
     upgrade
+        .protocols([super::auth::SUBPROTOCOL])
         .max_message_size(cap)
         .max_frame_size(cap)
         .on_upgrade(move |socket| connection::run(socket, app, slot))

@@ -1,0 +1,155 @@
+//! The playground: a web page at `/` that drives a session over `/v1/stream` (camera image,
+//! microphone or WAV, the streamed chain of thought, the plan drawn on the road). Its files are
+//! compiled into the binary, so it works offline and shows the version it was built with.
+//!
+//! Every answer carries a strict Content-Security-Policy: scripts, styles and connections only
+//! from this server (`connect-src 'self'` covers the same-origin WebSocket), images and audio
+//! also from `blob:` (the user's own files, shown locally), nothing framed, no forms posted.
+
+use axum::extract::Path;
+use axum::http::{header, HeaderName, HeaderValue};
+use axum::response::{IntoResponse, Response};
+
+use super::error::{ApiError, ErrorKind};
+
+/// One file of the page.
+struct Asset {
+    name: &'static str,
+    content_type: &'static str,
+    body: &'static [u8],
+}
+
+/// The files under `/playground/`; `index.html` is also `/`.
+const ASSETS: &[Asset] = &[
+    Asset {
+        name: "index.html",
+        content_type: "text/html; charset=utf-8",
+        body: include_bytes!("playground/index.html"),
+    },
+    Asset {
+        name: "style.css",
+        content_type: "text/css; charset=utf-8",
+        body: include_bytes!("playground/style.css"),
+    },
+    Asset {
+        name: "app.js",
+        content_type: "text/javascript; charset=utf-8",
+        body: include_bytes!("playground/app.js"),
+    },
+    Asset {
+        name: "session.js",
+        content_type: "text/javascript; charset=utf-8",
+        body: include_bytes!("playground/session.js"),
+    },
+    Asset {
+        name: "draw.js",
+        content_type: "text/javascript; charset=utf-8",
+        body: include_bytes!("playground/draw.js"),
+    },
+    Asset {
+        name: "capture-worklet.js",
+        content_type: "text/javascript; charset=utf-8",
+        body: include_bytes!("playground/capture-worklet.js"),
+    },
+    Asset {
+        name: "icon.svg",
+        content_type: "image/svg+xml",
+        body: include_bytes!("playground/icon.svg"),
+    },
+    // The bundled model's example (a synthetic-world frame and an urgent "Turn left at the
+    // intersection."), so that the page plans something before the user brings anything.
+    Asset {
+        name: "example.jpg",
+        content_type: "image/jpeg",
+        body: include_bytes!("../../models/echovla-mini/examples/front_camera.jpg"),
+    },
+    Asset {
+        name: "example.wav",
+        content_type: "audio/wav",
+        body: include_bytes!("../../models/echovla-mini/examples/turn_left_urgent.wav"),
+    },
+];
+
+/// The page's Content-Security-Policy.
+pub const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; \
+    img-src 'self' blob:; media-src 'self' blob:; connect-src 'self'; \
+    base-uri 'none'; form-action 'none'; frame-ancestors 'none'";
+
+/// URL paths the page is served under (open without an API key: the page holds no secret, and
+/// asks for the key to call the API).
+pub fn is_page_path(path: &str) -> bool {
+    path == "/" || path.starts_with("/playground/")
+}
+
+/// `GET /`.
+pub async fn index() -> Response {
+    serve(&ASSETS[0])
+}
+
+/// `GET /playground/{name}`.
+pub async fn asset(Path(name): Path<String>) -> Response {
+    match ASSETS.iter().find(|a| a.name == name) {
+        Some(asset) => serve(asset),
+        None => ApiError::new(
+            ErrorKind::NotFound,
+            format!("the playground has no file {name:?}"),
+        )
+        .into_response(),
+    }
+}
+
+fn serve(asset: &Asset) -> Response {
+    let headers = [
+        (
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(asset.content_type),
+        ),
+        (
+            header::CONTENT_SECURITY_POLICY,
+            HeaderValue::from_static(CSP),
+        ),
+        (
+            header::X_CONTENT_TYPE_OPTIONS,
+            HeaderValue::from_static("nosniff"),
+        ),
+        (
+            header::REFERRER_POLICY,
+            HeaderValue::from_static("no-referrer"),
+        ),
+        (header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY")),
+        // The microphone for this origin only; no camera, no location.
+        (
+            HeaderName::from_static("permissions-policy"),
+            HeaderValue::from_static("microphone=(self), camera=(), geolocation=()"),
+        ),
+        // The files change with the binary: revalidate rather than serve a stale page.
+        (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
+    ];
+    (headers, asset.body).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_asset_has_a_unique_name_and_content() {
+        for (i, a) in ASSETS.iter().enumerate() {
+            assert!(!a.body.is_empty(), "{} is empty", a.name);
+            assert!(
+                ASSETS[i + 1..].iter().all(|b| b.name != a.name),
+                "{} twice",
+                a.name
+            );
+        }
+        assert_eq!(ASSETS[0].name, "index.html");
+    }
+
+    #[test]
+    fn page_paths() {
+        assert!(is_page_path("/"));
+        assert!(is_page_path("/playground/app.js"));
+        assert!(!is_page_path("/v1/plan"));
+        assert!(!is_page_path("/playgroundx"));
+    }
+}
