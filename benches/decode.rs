@@ -1,12 +1,14 @@
 //! Decode-time CPU kernels: the GEMV of `model::linear` against candle's matmul for the decoder's
 //! and the LM head's shapes, and one decode step of a mid-size random decoder (1024 wide, 12 layers,
-//! Qwen2's 151 936-token vocabulary) after a 256-token prompt. `ECHOVLA_GEMV=0` turns the GEMV off
-//! for the decode step, for an A/B run of the same binary.
+//! Qwen2's 151 936-token vocabulary) after a 256-token prompt, in f32 and with `--quant q8_0` /
+//! `q4k` (each quantized model's logits error against f32 is printed). `ECHOVLA_GEMV=0` turns the
+//! GEMV off for the f32 decode step, for an A/B run of the same binary.
 
 use candle_core::{DType, Device, Module, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion};
 use echovla::config::ModelConfig;
 use echovla::model::linear::Linear;
+use echovla::model::quant::Quant;
 use echovla::model::text::{Positions3, TextModel};
 use echovla::weights::random::RandomBackend;
 
@@ -40,27 +42,61 @@ fn decode_step(c: &mut Criterion) {
         "decode bench config",
     )
     .expect("config");
-    let vb = RandomBackend::var_builder(7, DType::F32, &dev);
-    let model = TextModel::new(&config.thinker.text_config, vb.pp("thinker")).expect("model");
-    let prompt: Vec<u32> = (0..256).map(|i| 1000 + i).collect();
-    let mut cache = model.new_cache();
-    let embeds = model.embed(&prompt).expect("embed");
-    model
-        .forward(&embeds, &Positions3::text(0, prompt.len()), &mut cache)
-        .expect("prefill");
-    let next = model.embed(&[4242]).expect("embed");
     let gemv = std::env::var("ECHOVLA_GEMV").map_or(true, |v| v != "0");
+    let prompt: Vec<u32> = (0..256).map(|i| 1000 + i).collect();
     let mut group = c.benchmark_group("decode_step_mid_1024x12_vocab151936");
     group.sample_size(10);
-    group.bench_function(if gemv { "gemv" } else { "candle matmul" }, |b| {
-        b.iter(|| {
+    let mut float_logits: Option<Tensor> = None;
+    // f32, then `--quant q8_0` and `q4k` (the same random weights, quantized as they are built).
+    for quant in [None, Some(Quant::Q8_0), Some(Quant::Q4K)] {
+        let vb = RandomBackend::var_builder(7, DType::F32, &dev);
+        let model = TextModel::with_quant(&config.thinker.text_config, vb.pp("thinker"), quant)
+            .expect("model");
+        let mut cache = model.new_cache();
+        let embeds = model.embed(&prompt).expect("embed");
+        model
+            .forward(&embeds, &Positions3::text(0, prompt.len()), &mut cache)
+            .expect("prefill");
+        let next = model.embed(&[4242]).expect("embed");
+        let step = |cache: &mut echovla::model::kv_cache::KvCache| {
             let h = model
-                .forward(&next, &Positions3::text(256, 1), &mut cache)
+                .forward(&next, &Positions3::text(256, 1), cache)
                 .expect("step");
             cache.truncate(256);
             model.logits(&h).expect("logits")
-        })
-    });
+        };
+        // The logits' error against f32 for the same prompt (random weights: a property of the
+        // format, not of a trained model's margins — tests/quant.rs has those).
+        let logits = step(&mut cache).flatten_all().expect("flat");
+        match &float_logits {
+            None => float_logits = Some(logits),
+            Some(want) => {
+                let err = ((&logits - want)
+                    .and_then(|d| d.sqr())
+                    .and_then(|d| d.sum_all()))
+                .and_then(|d| d.to_scalar::<f32>())
+                .expect("diff")
+                    / want
+                        .sqr()
+                        .and_then(|d| d.sum_all())
+                        .and_then(|d| d.to_scalar::<f32>())
+                        .expect("norm");
+                let same_argmax = logits.argmax(0).and_then(|a| a.to_scalar::<u32>()).ok()
+                    == want.argmax(0).and_then(|a| a.to_scalar::<u32>()).ok();
+                eprintln!(
+                    "{}: logits rel L2 vs f32 {:.2e}, same argmax {same_argmax}",
+                    quant.map_or("f32", Quant::name),
+                    err.sqrt()
+                );
+            }
+        }
+        let name = match quant {
+            Some(q) => q.name(),
+            None if gemv => "f32 gemv",
+            None => "f32 candle matmul",
+        };
+        group.bench_function(name, |b| b.iter(|| step(&mut cache)));
+    }
     group.finish();
 }
 

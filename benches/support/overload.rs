@@ -218,13 +218,5 @@ async fn one(
 
 /// The value of one series line (`name{labels}`) in Prometheus text; 0 when absent.
 pub fn metric(text: &str, series: &str) -> f64 {
-    text.lines()
-        .find_map(|l| {
-            l.strip_prefix(series)?
-                .strip_prefix(' ')?
-                .trim()
-                .parse()
-                .ok()
-        })
-        .unwrap_or(0.0)
+    echovla::server::metrics::series_value(text, series).unwrap_or(0.0)
 }

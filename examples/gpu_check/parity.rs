@@ -142,6 +142,7 @@ fn load(fixtures: &Path, case: &Case, device: &Device, dtype: DType) -> Result<P
         dtype: Some(dtype),
         lora,
         progress: false,
+        quant: None,
     };
     let dir = fixtures.join("models").join(model);
     Pipeline::load(&dir.to_string_lossy(), device, &opts).map_err(err)

@@ -22,6 +22,10 @@ pub struct ModelArgs {
     /// PEFT LoRA adapter directory merged into the weights at load.
     #[arg(long)]
     pub lora: Option<std::path::PathBuf>,
+    /// Quantize the decoder's matrices and the LM head at load: q8_0 or q4k (GGML blocks,
+    /// candle's quantized matmul). The towers and the embedding stay in floats.
+    #[arg(long)]
+    pub quant: Option<String>,
 }
 
 impl ModelArgs {
@@ -31,8 +35,15 @@ impl ModelArgs {
 
     pub fn load_options(&self) -> anyhow::Result<LoadOptions> {
         let dtype = self.dtype.as_deref().map(parse_dtype).transpose()?;
+        let quant = self
+            .quant
+            .as_deref()
+            .map(str::parse::<crate::model::quant::Quant>)
+            .transpose()
+            .context("--quant")?;
         Ok(LoadOptions {
             dtype,
+            quant,
             lora: self.lora.clone(),
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
         })

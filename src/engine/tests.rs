@@ -132,9 +132,7 @@ async fn eventually(s: &Setup, series: &str, want: f64) -> f64 {
 }
 
 fn metric(text: &str, series: &str) -> f64 {
-    text.lines()
-        .find_map(|l| l.strip_prefix(series)?.trim().parse().ok())
-        .unwrap_or(f64::NAN)
+    crate::server::metrics::series_value(text, series).unwrap_or(f64::NAN)
 }
 
 #[tokio::test]

@@ -4,10 +4,17 @@
 //! candle's CPU matmul reaches about 9.5 GB/s of weights for that shape where torch reaches ~25 GB/s
 //! (SPEC §15). Each output here is a dot product of a contiguous weight row with the input, spread
 //! over rayon's threads, so the loop streams the weights once at memory speed. More rows (prefill,
-//! the encoders) and every other device keep candle's matmul.
+//! the encoders) and every other device keep candle's matmul. With `--quant` the decoder's layers
+//! hold GGML blocks instead (`model::quant`).
 
+use std::sync::Arc;
+
+use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8_0, GgmlType};
+use candle_core::quantized::{QMatMul, QTensor};
 use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
+
+use super::quant::Quant;
 
 /// Up to this many input rows take the GEMV path (a batched decode step of the default
 /// `--max-batch-size`); each weight row is read once for all of them.
@@ -18,9 +25,55 @@ const OUTPUTS_PER_TASK: usize = 64;
 /// `y = x Wᵀ + b` with `W` `[out, in]`, as `candle_nn::Linear`.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    inner: candle_nn::Linear,
-    /// The weight qualifies for the GEMV path (CPU, f32, contiguous).
-    gemv: bool,
+    weights: Weights,
+}
+
+#[derive(Debug, Clone)]
+enum Weights {
+    Dense {
+        inner: candle_nn::Linear,
+        /// The weight qualifies for the GEMV path (CPU, f32, contiguous).
+        gemv: bool,
+    },
+    /// GGML blocks (`--quant`).
+    Quantized {
+        blocks: QuantWeight,
+        bias: Option<Tensor>,
+        quant: Quant,
+    },
+}
+
+/// A quantized `[n, k]` weight.
+#[derive(Debug, Clone)]
+enum QuantWeight {
+    /// On the CPU: the blocks row by row, multiplied here on rayon's threads with candle's
+    /// block dot products (AVX2 at run time). candle's own `QMatMul` runs on a second, spinning
+    /// thread pool that collapses when rayon's workers share the cores (EchoVLA-mini on this
+    /// 2-core machine: 24 tokens/s through it, benches/RESULTS.md).
+    Cpu {
+        rows: Arc<CpuBlocks>,
+        n: usize,
+        k: usize,
+    },
+    /// Elsewhere: candle's quantized matmul.
+    Device(QMatMul),
+}
+
+#[derive(Debug)]
+enum CpuBlocks {
+    Q8_0(Vec<BlockQ8_0>),
+    Q4K(Vec<BlockQ4K>),
+}
+
+impl CpuBlocks {
+    fn to_float(&self, len: usize) -> Vec<f32> {
+        let mut out = vec![0f32; len];
+        match self {
+            CpuBlocks::Q8_0(b) => BlockQ8_0::to_float(b, &mut out),
+            CpuBlocks::Q4K(b) => BlockQ4K::to_float(b, &mut out),
+        }
+        out
+    }
 }
 
 impl Linear {
@@ -30,24 +83,84 @@ impl Linear {
             && w.dtype() == DType::F32
             && w.is_contiguous()
             && gemv_enabled();
-        Self { inner, gemv }
+        Self {
+            weights: Weights::Dense { inner, gemv },
+        }
     }
 
-    pub fn weight(&self) -> &Tensor {
-        self.inner.weight()
+    /// The same layer with its weight in `quant` blocks; unchanged when the input width is not a
+    /// multiple of the block size (or it is quantized already).
+    pub fn quantized(self, quant: Quant) -> Result<Self> {
+        let Weights::Dense { inner, .. } = &self.weights else {
+            return Ok(self);
+        };
+        let (_, k) = inner.weight().dims2()?;
+        if k % quant.block_size() != 0 {
+            return Ok(self);
+        }
+        let weight = inner.weight();
+        let blocks = if weight.device().is_cpu() {
+            let (n, k) = weight.dims2()?;
+            let rows = match quant {
+                Quant::Q8_0 => CpuBlocks::Q8_0(quantize_weight(weight)?),
+                Quant::Q4K => CpuBlocks::Q4K(quantize_weight(weight)?),
+            };
+            QuantWeight::Cpu {
+                rows: Arc::new(rows),
+                n,
+                k,
+            }
+        } else {
+            QuantWeight::Device(QMatMul::from_qtensor(QTensor::quantize(
+                weight,
+                quant.ggml(),
+            )?)?)
+        };
+        Ok(Self {
+            weights: Weights::Quantized {
+                blocks,
+                bias: inner.bias().cloned(),
+                quant,
+            },
+        })
+    }
+
+    /// The weight's format when quantized.
+    pub fn quant(&self) -> Option<Quant> {
+        match &self.weights {
+            Weights::Quantized { quant, .. } => Some(*quant),
+            Weights::Dense { .. } => None,
+        }
+    }
+
+    /// The float weight (`None` once quantized).
+    pub fn weight(&self) -> Option<&Tensor> {
+        match &self.weights {
+            Weights::Dense { inner, .. } => Some(inner.weight()),
+            Weights::Quantized { .. } => None,
+        }
     }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (inner, gemv) = match &self.weights {
+            Weights::Dense { inner, gemv } => (inner, *gemv),
+            Weights::Quantized { blocks, bias, .. } => {
+                let y = blocks.forward(&x.to_dtype(DType::F32)?)?;
+                let y = match bias {
+                    Some(b) => y.broadcast_add(&b.to_dtype(DType::F32)?)?,
+                    None => y,
+                };
+                return y.to_dtype(x.dtype());
+            }
+        };
         let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?.max(1);
-        if !(self.gemv && x.dtype() == DType::F32 && rows <= GEMV_MAX_ROWS) {
-            return self.inner.forward(x);
+        if !(gemv && x.dtype() == DType::F32 && rows <= GEMV_MAX_ROWS) {
+            return inner.forward(x);
         }
-        let y = x
-            .contiguous()?
-            .apply_op2_no_bwd(self.inner.weight(), &Gemv)?;
-        match self.inner.bias() {
+        let y = x.contiguous()?.apply_op2_no_bwd(inner.weight(), &Gemv)?;
+        match inner.bias() {
             Some(b) => y.broadcast_add(b),
             None => Ok(y),
         }
@@ -111,22 +224,28 @@ impl CustomOp2 for Gemv {
 fn gemv(x: &[f32], w: &[f32], n: usize, k: usize) -> Vec<f32> {
     let rows = x.len() / k.max(1);
     let dot = dot_kernel();
+    by_outputs(rows, n, |j, r| {
+        dot(&w[j * k..(j + 1) * k], &x[r * k..(r + 1) * k])
+    })
+}
+
+/// `out[r·n + j] = f(j, r)` for `rows` inputs and `n` outputs, the outputs split over rayon's
+/// threads so that each weight row is read once for all inputs.
+fn by_outputs(rows: usize, n: usize, f: impl Fn(usize, usize) -> f32 + Sync) -> Vec<f32> {
     // Column-major while computing (outputs of one task contiguous), transposed at the end.
     let mut by_output = vec![0f32; n * rows];
     by_output
-        .par_chunks_mut(OUTPUTS_PER_TASK * rows)
+        .par_chunks_mut(OUTPUTS_PER_TASK * rows.max(1))
         .enumerate()
         .for_each(|(task, out)| {
             let first = task * OUTPUTS_PER_TASK;
-            for (o, slots) in out.chunks_mut(rows).enumerate() {
-                let j = first + o;
-                let w_row = &w[j * k..(j + 1) * k];
+            for (o, slots) in out.chunks_mut(rows.max(1)).enumerate() {
                 for (r, slot) in slots.iter_mut().enumerate() {
-                    *slot = dot(w_row, &x[r * k..(r + 1) * k]);
+                    *slot = f(first + o, r);
                 }
             }
         });
-    if rows == 1 {
+    if rows <= 1 {
         return by_output;
     }
     let mut out = vec![0f32; n * rows];
@@ -136,6 +255,75 @@ fn gemv(x: &[f32], w: &[f32], n: usize, k: usize) -> Vec<f32> {
         }
     }
     out
+}
+
+/// `flat` (whole rows, each a multiple of the block) in GGML blocks.
+fn quantize_rows<T: GgmlType>(flat: &[f32]) -> Vec<T> {
+    let mut blocks = vec![T::zeros(); flat.len() / T::BLCK_SIZE];
+    T::from_float(flat, &mut blocks);
+    blocks
+}
+
+/// A `[n, k]` weight in blocks of `T`, converted a slab of rows at a time: the float copy that
+/// the conversion reads is never more than ~32 MB (an LM head of 151k × 2048 is 1.2 GB).
+fn quantize_weight<T: GgmlType>(weight: &Tensor) -> Result<Vec<T>> {
+    let (n, k) = weight.dims2()?;
+    let slab = ((32 << 20) / (4 * k.max(1))).max(1);
+    let mut blocks = Vec::with_capacity(n * k / T::BLCK_SIZE);
+    for start in (0..n).step_by(slab) {
+        let rows = weight
+            .narrow(0, start, slab.min(n - start))?
+            .to_dtype(DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        blocks.extend(quantize_rows::<T>(&rows));
+    }
+    Ok(blocks)
+}
+
+/// `x [rows, k] · Wᵀ` for `W` in blocks of `T`: the inputs quantized once to the blocks' dot
+/// partner (8-bit), then one block dot product per (output, input) pair.
+fn quant_matmul<T: GgmlType>(x: &[f32], w: &[T], n: usize, k: usize) -> Vec<f32> {
+    let rows = x.len() / k.max(1);
+    let (w_blocks, x_blocks) = (k / T::BLCK_SIZE, k / T::VecDotType::BLCK_SIZE);
+    let xq: Vec<T::VecDotType> = quantize_rows(x);
+    by_outputs(rows, n, |j, r| {
+        T::vec_dot(
+            k,
+            &w[j * w_blocks..(j + 1) * w_blocks],
+            &xq[r * x_blocks..(r + 1) * x_blocks],
+        )
+    })
+}
+
+impl QuantWeight {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (rows, n, k) = match self {
+            QuantWeight::Device(matmul) => return matmul.forward(&x.contiguous()?),
+            QuantWeight::Cpu { rows, n, k } => (rows, *n, *k),
+        };
+        let dims = x.dims().to_vec();
+        if dims.last() != Some(&k) {
+            candle_core::bail!("quantized linear: input {dims:?} against weight [{n}, {k}]")
+        }
+        let inputs = x.elem_count() / k.max(1);
+        if inputs > GEMV_MAX_ROWS {
+            // A prefill: the weight back in floats once for all rows, through candle's GEMM
+            // (O(n·k) to expand against O(rows·n·k) to multiply).
+            let w = Tensor::from_vec(rows.to_float(n * k), (n, k), x.device())?;
+            return candle_nn::Linear::new(w, None).forward(x);
+        }
+        let xs = x.flatten_all()?.to_vec1::<f32>()?;
+        let out = match rows.as_ref() {
+            CpuBlocks::Q8_0(w) => quant_matmul(&xs, w, n, k),
+            CpuBlocks::Q4K(w) => quant_matmul(&xs, w, n, k),
+        };
+        let mut out_dims = dims;
+        if let Some(last) = out_dims.last_mut() {
+            *last = n;
+        }
+        Tensor::from_vec(out, out_dims, x.device())
+    }
 }
 
 type DotFn = fn(&[f32], &[f32]) -> f32;
@@ -192,6 +380,10 @@ fn dot_lanes<const LANES: usize, const FMA: bool>(a: &[f32], b: &[f32]) -> f32 {
 mod tests {
     use super::*;
 
+    fn uses_gemv(layer: &Linear) -> bool {
+        matches!(layer.weights, Weights::Dense { gemv: true, .. })
+    }
+
     fn rel_l2(a: &Tensor, b: &Tensor) -> f32 {
         let d = (a - b)
             .and_then(|d| d.sqr())
@@ -215,7 +407,7 @@ mod tests {
                 .transpose()?;
             let inner = candle_nn::Linear::new(w, b);
             let fast = Linear::new(inner.clone());
-            assert_eq!(fast.gemv, gemv_enabled());
+            assert_eq!(uses_gemv(&fast), gemv_enabled());
             let x = Tensor::randn(0f32, 1.0, (1, rows, k), &dev)?;
             let (got, want) = (fast.forward(&x)?, inner.forward(&x)?);
             assert_eq!(got.dims(), want.dims());
@@ -247,6 +439,38 @@ mod tests {
     }
 
     #[test]
+    fn quantized_layers_stay_close_to_the_float_product() -> Result<()> {
+        let dev = Device::Cpu;
+        // (in, out, rows): a multiple of both block sizes (a decode step, a batched one, a prefill
+        // beyond GEMV_MAX_ROWS), a multiple of 32 only.
+        for (k, n, rows) in [(512, 96, 1), (512, 96, 5), (512, 96, 12), (96, 40, 3)] {
+            let w = Tensor::randn(0f32, 0.05, (n, k), &dev)?;
+            let b = Tensor::randn(0f32, 0.1, n, &dev)?;
+            let x = Tensor::randn(0f32, 1.0, (1, rows, k), &dev)?;
+            let float = candle_nn::Linear::new(w, Some(b));
+            let want = float.forward(&x)?;
+            // Gaussian weights: ~1 % error at 8 bits, ~7 % at 4.5 (trained weights do better).
+            for (quant, tol) in [(Quant::Q8_0, 0.015), (Quant::Q4K, 0.12)] {
+                let layer = Linear::new(float.clone()).quantized(quant)?;
+                if k % quant.block_size() != 0 {
+                    assert_eq!(layer.quant(), None, "{quant} of width {k} stays f32");
+                    assert!(layer.weight().is_some());
+                    continue;
+                }
+                assert_eq!(layer.quant(), Some(quant));
+                assert!(layer.weight().is_none());
+                let got = layer.forward(&x)?;
+                assert_eq!(got.dims(), want.dims());
+                let err = rel_l2(&got, &want);
+                assert!(err < tol, "{quant} {k}x{n}x{rows}: rel L2 {err}");
+                // Not the float result by accident: the quantization is really there.
+                assert!(err > 1e-5, "{quant} {k}x{n}x{rows}: rel L2 {err}");
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
     fn more_rows_and_non_f32_weights_keep_candles_matmul() -> Result<()> {
         let dev = Device::Cpu;
         let w = Tensor::randn(0f32, 1.0, (8, 16), &dev)?;
@@ -255,7 +479,7 @@ mod tests {
         let want = x.broadcast_matmul(&w.t()?)?;
         assert!(rel_l2(&fast.forward(&x)?, &want) < 1e-6);
         let half = Linear::new(candle_nn::Linear::new(w.to_dtype(DType::BF16)?, None));
-        assert!(!half.gemv);
+        assert!(!uses_gemv(&half));
         Ok(())
     }
 }

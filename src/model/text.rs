@@ -9,6 +9,7 @@ use candle_nn::{Embedding, VarBuilder};
 use super::attention::causal_attention;
 use super::kv_cache::KvCache;
 use super::linear::{linear, linear_no_bias, Linear};
+use super::quant::Quant;
 use crate::config::TextConfig;
 
 /// 3-D position ids (t, h, w) of a run of tokens, as `get_rope_index` produces them.
@@ -154,14 +155,19 @@ struct Attention {
 }
 
 impl Attention {
-    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<Quant>) -> Result<Self> {
         let head_dim = cfg.head_dim();
         let (h, kv) = (cfg.num_attention_heads, cfg.num_key_value_heads);
+        let q = |l| quantized(l, quant);
         Ok(Self {
-            q_proj: linear(cfg.hidden_size, h * head_dim, vb.pp("q_proj"))?,
-            k_proj: linear(cfg.hidden_size, kv * head_dim, vb.pp("k_proj"))?,
-            v_proj: linear(cfg.hidden_size, kv * head_dim, vb.pp("v_proj"))?,
-            o_proj: linear_no_bias(h * head_dim, cfg.hidden_size, vb.pp("o_proj"))?,
+            q_proj: q(linear(cfg.hidden_size, h * head_dim, vb.pp("q_proj"))?)?,
+            k_proj: q(linear(cfg.hidden_size, kv * head_dim, vb.pp("k_proj"))?)?,
+            v_proj: q(linear(cfg.hidden_size, kv * head_dim, vb.pp("v_proj"))?)?,
+            o_proj: q(linear_no_bias(
+                h * head_dim,
+                cfg.hidden_size,
+                vb.pp("o_proj"),
+            )?)?,
             num_heads: h,
             num_kv_heads: kv,
             head_dim,
@@ -243,14 +249,15 @@ struct Mlp {
 }
 
 impl Mlp {
-    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<Quant>) -> Result<Self> {
         let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
+        let q = |l| quantized(l, quant);
         Ok(Self {
             act: crate::config::parse_activation(&cfg.hidden_act)
                 .map_err(|e| candle_core::Error::Msg(format!("text_config.hidden_act: {e}")))?,
-            gate_proj: linear_no_bias(h, i, vb.pp("gate_proj"))?,
-            up_proj: linear_no_bias(h, i, vb.pp("up_proj"))?,
-            down_proj: linear_no_bias(i, h, vb.pp("down_proj"))?,
+            gate_proj: q(linear_no_bias(h, i, vb.pp("gate_proj"))?)?,
+            up_proj: q(linear_no_bias(h, i, vb.pp("up_proj"))?)?,
+            down_proj: q(linear_no_bias(i, h, vb.pp("down_proj"))?)?,
         })
     }
 }
@@ -275,10 +282,10 @@ struct DecoderLayer {
 }
 
 impl DecoderLayer {
-    fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &TextConfig, vb: VarBuilder, quant: Option<Quant>) -> Result<Self> {
         Ok(Self {
-            self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
-            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+            self_attn: Attention::new(cfg, vb.pp("self_attn"), quant)?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"), quant)?,
             input_layernorm: RmsNorm::new(
                 cfg.hidden_size,
                 cfg.rms_norm_eps,
@@ -349,13 +356,19 @@ pub struct TextModel {
 impl TextModel {
     /// `vb` is rooted at the thinker: the decoder is `model.*`, the head `lm_head`.
     pub fn new(cfg: &TextConfig, vb: VarBuilder) -> Result<Self> {
+        Self::with_quant(cfg, vb, None)
+    }
+
+    /// With `quant`, each decoder projection and the LM head are quantized as they are read
+    /// (`model::quant`); the embedding and the norms stay in floats.
+    pub fn with_quant(cfg: &TextConfig, vb: VarBuilder, quant: Option<Quant>) -> Result<Self> {
         let vb_m = vb.pp("model");
         let embed_weight = vb_m
             .pp("embed_tokens")
             .get((cfg.vocab_size, cfg.hidden_size), "weight")?;
         let embed_tokens = Embedding::new(embed_weight.clone(), cfg.hidden_size);
         let layers = (0..cfg.num_hidden_layers)
-            .map(|i| DecoderLayer::new(cfg, vb_m.pp("layers").pp(i)))
+            .map(|i| DecoderLayer::new(cfg, vb_m.pp("layers").pp(i), quant))
             .collect::<Result<Vec<_>>>()?;
         let norm = RmsNorm::new(cfg.hidden_size, cfg.rms_norm_eps, vb_m.pp("norm"))?;
         // "lm_head present ⇒ untied": transformers 4.57 and 5 read tie_word_embeddings at different
@@ -365,6 +378,7 @@ impl TextModel {
         } else {
             Linear::new(candle_nn::Linear::new(embed_weight, None))
         };
+        let lm_head = quantized(lm_head, quant)?;
         Ok(Self {
             embed_tokens,
             layers,
@@ -387,6 +401,30 @@ impl TextModel {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// How many of the decoder's matrices (projections and LM head) hold quantized blocks, of
+    /// how many: with `--quant`, those whose input width is not a multiple of the block stay f32.
+    pub fn quantized_matrices(&self) -> (usize, usize) {
+        let all: Vec<&Linear> = self
+            .layers
+            .iter()
+            .flat_map(|l| {
+                let (a, m) = (&l.self_attn, &l.mlp);
+                [
+                    &a.q_proj,
+                    &a.k_proj,
+                    &a.v_proj,
+                    &a.o_proj,
+                    &m.gate_proj,
+                    &m.up_proj,
+                    &m.down_proj,
+                ]
+            })
+            .chain(std::iter::once(&self.lm_head))
+            .collect();
+        let quantized = all.iter().filter(|l| l.quant().is_some()).count();
+        (quantized, all.len())
     }
 
     pub fn new_cache(&self) -> KvCache {
@@ -462,4 +500,12 @@ impl TextModel {
 /// Index of the largest value of a 1-D f32 tensor (greedy decoding).
 pub fn argmax_last(logits: &Tensor) -> Result<u32> {
     logits.argmax(D::Minus1)?.to_scalar::<u32>()
+}
+
+/// `layer` in `quant` blocks, or as it is.
+fn quantized(layer: Linear, quant: Option<Quant>) -> Result<Linear> {
+    match quant {
+        Some(q) => layer.quantized(q),
+        None => Ok(layer),
+    }
 }

@@ -10,6 +10,7 @@ use candle_nn::VarBuilder;
 
 use super::audio_encoder::AudioEncoder;
 use super::kv_cache::KvCache;
+use super::quant::Quant;
 use super::rope::RopeTokens;
 use super::text::{Positions3, TextModel};
 use super::vision_encoder::VisionEncoder;
@@ -50,8 +51,18 @@ impl Thinker {
     /// `vb` rooted at the thinker (see `weights::Checkpoint::var_builder`): `model.*` + `lm_head`,
     /// `audio_tower.*`, `visual.*`.
     pub fn new(config: &ThinkerConfig, vb: VarBuilder) -> std::result::Result<Self, ThinkerError> {
+        Self::with_quant(config, vb, None)
+    }
+
+    /// With the decoder's matrices in `quant` blocks (`model::quant`).
+    pub fn with_quant(
+        config: &ThinkerConfig,
+        vb: VarBuilder,
+        quant: Option<Quant>,
+    ) -> std::result::Result<Self, ThinkerError> {
         Ok(Self {
-            text: TextModel::new(&config.text_config, vb.clone()).map_err(ThinkerError::Text)?,
+            text: TextModel::with_quant(&config.text_config, vb.clone(), quant)
+                .map_err(ThinkerError::Text)?,
             audio: Arc::new(AudioEncoder::new(
                 &config.audio_config,
                 vb.pp("audio_tower"),

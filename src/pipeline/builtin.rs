@@ -85,6 +85,9 @@ impl Pipeline {
             ModelChoice::Demo if opts.lora.is_some() => Err(PipelineError::InvalidRequest(
                 "--lora needs a real checkpoint (the demo model has random weights)".into(),
             )),
+            ModelChoice::Demo if opts.quant.is_some() => Err(PipelineError::InvalidRequest(
+                "--quant needs a checkpoint (the demo model is built in memory, in floats)".into(),
+            )),
             ModelChoice::Demo => Pipeline::demo(device),
             ModelChoice::Mini(dir) => {
                 let mut pipeline = Pipeline::load(&dir.to_string_lossy(), device, opts)?;

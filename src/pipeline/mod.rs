@@ -124,8 +124,18 @@ impl Pipeline {
     pub fn load(model: &str, device: &Device, opts: &LoadOptions) -> Result<Self, PipelineError> {
         let ckpt = Checkpoint::open(model, device, opts)?;
         // The source (tensor name, shape) stays attached to the error.
-        let thinker = Thinker::new(&ckpt.config.thinker, ckpt.var_builder())?;
+        let thinker = Thinker::with_quant(&ckpt.config.thinker, ckpt.var_builder(), opts.quant)?;
         ckpt.finish_loading()?;
+        if let Some(quant) = opts.quant {
+            let (quantized, all) = thinker.text.quantized_matrices();
+            tracing::info!(
+                %quant,
+                quantized,
+                all,
+                "decoder matrices quantized (those whose input width is not a multiple of {} stay f32)",
+                quant.block_size()
+            );
+        }
         let tokenizer = Tokenizer::from_model_dir(&ckpt.dir, Some(&ckpt.config.thinker))?;
         let eos_token_ids = eos_ids(&ckpt.dir, &ckpt.config.thinker, &tokenizer)?;
         let processors = Processors::from_model_dir(&ckpt.dir)?;

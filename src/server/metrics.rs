@@ -88,3 +88,30 @@ pub async fn track(State(metrics): State<Metrics>, request: Request, next: Next)
         .record(started.elapsed().as_secs_f64());
     response
 }
+
+/// The value of one series (`name` or `name{labels}`, exactly as written) in Prometheus text
+/// exposition, such as `GET /metrics` answers; `None` when the series is absent.
+pub fn series_value(text: &str, series: &str) -> Option<f64> {
+    text.lines().find_map(|l| {
+        l.strip_prefix(series)?
+            .strip_prefix(' ')?
+            .trim()
+            .parse()
+            .ok()
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn series_are_read_whole() {
+        let text = "# TYPE a counter\na 3\na_total 5\nb{x=\"1\"} 2.5\n";
+        assert_eq!(series_value(text, "a"), Some(3.0));
+        assert_eq!(series_value(text, "a_total"), Some(5.0));
+        assert_eq!(series_value(text, "b{x=\"1\"}"), Some(2.5));
+        assert_eq!(series_value(text, "b"), None);
+        assert_eq!(series_value(text, "c"), None);
+    }
+}

@@ -62,6 +62,8 @@ impl std::fmt::Debug for Checkpoint {
 #[derive(Debug, Clone, Default)]
 pub struct LoadOptions {
     pub dtype: Option<DType>,
+    /// The decoder's matrices in GGML blocks (`--quant`), converted as they are read.
+    pub quant: Option<crate::model::quant::Quant>,
     /// A PEFT LoRA adapter directory to merge into the weights.
     pub lora: Option<PathBuf>,
     /// Show a progress bar while tensors are read (off for tests and small models).

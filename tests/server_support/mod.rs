@@ -119,15 +119,7 @@ impl TestServer {
 
 /// The value of one series line (`name{labels}`) in Prometheus text; NaN when absent.
 pub fn metric(text: &str, series: &str) -> f64 {
-    text.lines()
-        .find_map(|l| {
-            l.strip_prefix(series)?
-                .strip_prefix(' ')?
-                .trim()
-                .parse()
-                .ok()
-        })
-        .unwrap_or(f64::NAN)
+    echovla::server::metrics::series_value(text, series).unwrap_or(f64::NAN)
 }
 
 /// Polls /metrics until `series` reaches `at_least` (work is cancelled asynchronously).
