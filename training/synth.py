@@ -72,15 +72,17 @@ def draw_triple(split, index, seed, **overrides):
     rng = random.Random(f"{seed}/{split}/{index}")
     maneuver = rng.choice(world.MANEUVERS)
     scene = world.sample_scene(rng, maneuver)
-    pool = world.PHRASINGS[maneuver]
-    phrasings = pool[world.TRAIN_PHRASINGS:] if split == "test" else pool[:world.TRAIN_PHRASINGS]
-    voices = world.TEST_VOICES if split == "test" else world.TRAIN_VOICES
+    test = split == "test"
+    phrasings = (world.TEST_PHRASINGS if test else world.TRAIN_PHRASINGS)[maneuver]
+    voices = world.TEST_VOICES if test else world.TRAIN_VOICES
     with_ego = rng.random() < 0.75
+    # (the test split draws exactly as before the phrasing/voice pools of train grew: same seed, same test set)
     d = {
         "maneuver": maneuver, "scene": scene,
         "phrasing": rng.choice(phrasings),
         "voice": rng.choice(voices),
-        "rate": rng.choice(world.RATES), "pitch": rng.choice(world.PITCHES),
+        "rate": rng.choice(world.RATES if test else world.TRAIN_RATES),
+        "pitch": rng.choice(world.PITCHES if test else world.TRAIN_PITCHES),
         "ego_speed": rng.choice(world.EGO_SPEEDS) if with_ego else None,
         "img_seed": rng.randrange(2**31), "aug_seed": rng.randrange(2**31),
     }

@@ -41,36 +41,94 @@ CANONICAL = {
 }
 DELIVERY = {"normal": "at a calm, normal pace", "urgent": "fast and loud", "hesitant": "slowly and quietly"}
 
-# Phrasings: the first TRAIN_PHRASINGS of each list are for train/val, the rest only for test.
-TRAIN_PHRASINGS = 4
-PHRASINGS = {
-    "straight": ["Go straight.", "Keep going straight ahead.", "Just continue straight.",
-                 "Drive straight on.", "Carry on straight ahead, please.", "Stay on this road and go straight."],
-    "left": ["Turn left.", "Turn left at the intersection.", "Make a left turn here.",
-             "Go left at the crossing.", "Hang a left at the junction.", "Please turn to the left up here."],
-    "right": ["Turn right.", "Turn right at the intersection.", "Make a right turn here.",
-              "Go right at the crossing.", "Hang a right at the junction.", "Please turn to the right up here."],
+# Phrasings. TEST_PHRASINGS (two per command) occur only in the test split, and never verbatim in train/val.
+# TRAIN_PHRASINGS (17 per command: the first four are the original ones) are sentences over the same small
+# closed vocabulary (halt / brake / stop, quicker / faster / hurry, junction / crossing / intersection,
+# shoulder, tail / follow / stick behind, lane on the left, ...): the test phrasings are *new sentences*,
+# not new words — several of their words and fragments ("halt", "shoulder", "quicker", "foot down",
+# "brake a little") occur in training phrasings.
+TRAIN_PHRASINGS = {
+    "straight": ["Go straight.", "Keep going straight ahead.", "Just continue straight.", "Drive straight on.",
+                 "Straight ahead, please.", "Continue straight on.", "Keep straight.", "Go straight on through.",
+                 "Head straight on.", "Keep driving straight.", "Stay straight on this road.", "Keep going forward.",
+                 "Go straight ahead.", "Continue on this road.", "Carry straight on.", "Stay on the road ahead.",
+                 "Just keep going straight, please."],
+    "left": ["Turn left.", "Turn left at the intersection.", "Make a left turn here.", "Go left at the crossing.",
+             "Turn left at the junction.", "Take a left here.", "Left turn at the crossing.", "Please turn left.",
+             "Turn left up here.", "Hang a left.", "Go left up here.", "Make a left at the junction.",
+             "Turn to the left at the intersection.", "Turn left at the next crossing.",
+             "Go left at the junction, please.", "Left at the intersection.", "Make a left turn at the crossing."],
+    "right": ["Turn right.", "Turn right at the intersection.", "Make a right turn here.", "Go right at the crossing.",
+              "Turn right at the junction.", "Take a right here.", "Right turn at the crossing.", "Please turn right.",
+              "Turn right up here.", "Hang a right.", "Go right up here.", "Make a right at the junction.",
+              "Turn to the right at the intersection.", "Turn right at the next crossing.",
+              "Go right at the junction, please.", "Right at the intersection.", "Make a right turn at the crossing."],
     "lane_left": ["Change lanes to the left.", "Move into the left lane.", "Switch to the left lane.",
-                  "Get over to the left lane.", "Shift one lane to the left, please.", "Merge into the lane on the left."],
+                  "Get over to the left lane.", "Change to the left lane.", "Move one lane over to the left.",
+                  "Shift into the left lane.", "Merge left.", "Merge into the left lane.", "Take the lane on the left.",
+                  "Switch lanes to the left, please.", "Go into the lane on the left.",
+                  "Change into the left lane, please.", "Shift over to the left lane.", "Move one lane left.",
+                  "Lane change to the left.", "Use the lane on the left."],
     "lane_right": ["Change lanes to the right.", "Move into the right lane.", "Switch to the right lane.",
-                   "Get over to the right lane.", "Shift one lane to the right, please.", "Merge into the lane on the right."],
+                   "Get over to the right lane.", "Change to the right lane.", "Move one lane over to the right.",
+                   "Shift into the right lane.", "Merge right.", "Merge into the right lane.",
+                   "Take the lane on the right.", "Switch lanes to the right, please.", "Go into the lane on the right.",
+                   "Change into the right lane, please.", "Shift over to the right lane.", "Move one lane right.",
+                   "Lane change to the right.", "Use the lane on the right."],
     "stop": ["Stop the car.", "Stop now.", "Please stop.", "Bring the car to a stop.",
-             "Halt right here.", "Come to a full stop."],
+             "Halt.", "Halt the car.", "Halt now, please.", "Stop right now.", "Stop here.", "Brake to a stop.",
+             "Come to a stop.", "Stop the car right here.", "Full stop, please.", "Halt here.", "Stop, stop, stop.",
+             "Brake hard and stop.", "Stop the car here, please."],
     "pull_over": ["Pull over.", "Pull over to the side.", "Pull over on the right.", "Park at the side of the road.",
-                  "Find a spot on the shoulder and pull in.", "Pull onto the shoulder, please."],
+                  "Pull over onto the shoulder.", "Pull in on the shoulder.", "Park on the shoulder.",
+                  "Pull in at the side.", "Pull over here, please.", "Stop on the shoulder.",
+                  "Pull in to the side of the road.", "Move onto the shoulder and park.",
+                  "Pull over to the shoulder, please.", "Park the car on the right side.", "Pull off onto the shoulder.",
+                  "Get onto the shoulder.", "Find a spot at the side of the road."],
     "speed_up": ["Speed up.", "Go faster.", "Accelerate, please.", "Pick up the pace.",
-                 "Step on it.", "Put your foot down and go quicker."],
+                 "Go quicker.", "Faster, please.", "Drive faster.", "Hurry up.", "Step on the gas.",
+                 "Put your foot down.", "Speed it up.", "Get a move on.", "Drive quicker, please.",
+                 "Hurry, go faster.", "Give it some gas.", "Accelerate now.", "Go a little faster."],
     "slow_down": ["Slow down.", "Go slower.", "Reduce your speed.", "Ease off the gas.",
-                  "Take it easy and brake a little.", "Not so fast, slow it down."],
-    "follow": ["Follow the car ahead.", "Follow that car.", "Stay behind the car in front.", "Keep following the vehicle ahead.",
-               "Tail the car in front of us.", "Stick behind the vehicle in front."],
+                  "Slow down a little.", "Brake a bit.", "Take it slow.", "Not so quick, please.",
+                  "Drive slower, please.", "Ease off a bit.", "Easy, slow down.", "Lower your speed.",
+                  "Go a little slower.", "Brake gently.", "Less speed, please.", "Slow it down a bit.",
+                  "Too fast, slow down."],
+    "follow": ["Follow the car ahead.", "Follow that car.", "Stay behind the car in front.",
+               "Keep following the vehicle ahead.", "Follow the vehicle in front.", "Tail that car.",
+               "Tail the vehicle ahead.", "Stick behind that car.", "Stay behind the vehicle ahead.",
+               "Follow the car in front, please.", "Keep behind the car ahead.", "Stick with the car ahead.",
+               "Follow behind that vehicle.", "Keep following that car.", "Trail the car ahead.",
+               "Stay with the car in front.", "Follow it."],
 }
+TEST_PHRASINGS = {
+    "straight": ["Carry on straight ahead, please.", "Stay on this road and go straight."],
+    "left": ["Hang a left at the junction.", "Please turn to the left up here."],
+    "right": ["Hang a right at the junction.", "Please turn to the right up here."],
+    "lane_left": ["Shift one lane to the left, please.", "Merge into the lane on the left."],
+    "lane_right": ["Shift one lane to the right, please.", "Merge into the lane on the right."],
+    "stop": ["Halt right here.", "Come to a full stop."],
+    "pull_over": ["Find a spot on the shoulder and pull in.", "Pull onto the shoulder, please."],
+    "speed_up": ["Step on it.", "Put your foot down and go quicker."],
+    "slow_down": ["Take it easy and brake a little.", "Not so fast, slow it down."],
+    "follow": ["Tail the car in front of us.", "Stick behind the vehicle in front."],
+}
+PHRASINGS = {m: TRAIN_PHRASINGS[m] + TEST_PHRASINGS[m] for m in TRAIN_PHRASINGS}
 
-# espeak-ng voices (language + variant). Test voices never appear in train/val.
-TRAIN_VOICES = ["en-us", "en-gb", "en+f3", "en+m2", "en-us+m3", "en-gb+f2", "en-gb-scotland", "en+Andy"]
+# espeak-ng voices (language + variant). The test voices, and the languages and variants they use
+# (en-029, en-us-nyc, en-gb-x-rp; +f4, +m5, +Annie), never appear in train/val; neither do the languages and
+# variants of make_fixtures.UNSEEN (en-gb-x-gbclan, en-gb-x-gbcwmd; +m6, +f5).
+TRAIN_LANGUAGES = ["en-us", "en-gb", "en-gb-scotland"]
+TRAIN_VARIANTS = ["", "f1", "f2", "f3", "m1", "m2", "m3", "m4", "m7", "m8", "Andy", "Alex", "Alicia", "Andrea",
+                  "adam", "belinda", "benjamin", "caleb", "david", "ed", "edward", "Gene", "iven", "john", "Lee",
+                  "linda", "max", "Michael", "Mike", "paul", "quincy", "rob", "robert", "steph", "zac", "anika",
+                  "klatt", "klatt3", "grandma", "grandpa", "aunty", "Jacky", "Mario", "norbert", "travis", "victor"]
+TRAIN_VOICES = [lang + (f"+{v}" if v else "") for lang in TRAIN_LANGUAGES for v in TRAIN_VARIANTS]
 TEST_VOICES = ["en-029", "en-us+f4", "en-gb-x-rp+m5", "en-us-nyc+Annie"]
-RATES = [145, 155, 165, 175]        # words per minute
-PITCHES = [35, 45, 55, 65]          # espeak-ng 0..99
+RATES = [145, 155, 165, 175]        # words per minute (test split)
+PITCHES = [35, 45, 55, 65]          # espeak-ng 0..99 (test split)
+TRAIN_RATES = list(range(130, 196, 5))
+TRAIN_PITCHES = list(range(25, 80, 5))
 
 
 def sample_scene(rng, maneuver):
