@@ -28,7 +28,7 @@ def common_prefix_len(items, stop_id):
 def forward_logits(model, b, prefix_len, pooled=None):
     """Logits [B, T - prefix_len, V] of positions prefix_len..T-1 (b: data.collate's batch, labels popped).
     With `pooled` (a dict), also puts there the per-sample mean of the audio and of the image embeddings
-    (for the auxiliary heads of train.py)."""
+    and the per-sample audio embeddings (for the auxiliary heads of train.py)."""
     inner = model.model
     ids, attn = b["input_ids"], b["attention_mask"]
     B, T = ids.shape
@@ -57,6 +57,7 @@ def forward_logits(model, b, prefix_len, pooled=None):
         pooled["audio"] = torch.stack([a.mean(0) for a in audio.split(n_audio)])
         n_image = (sfx == model.config.image_token_index).sum(-1).tolist()
         pooled["image"] = torch.stack([a.mean(0) for a in image.split(n_image)])
+        pooled["audio_seq"] = audio.split(n_audio)  # per-sample audio-tower outputs (the CTC head of train.py)
     out = lm(inputs_embeds=emb, position_ids=pos[:, :, P:], attention_mask=attn, cache=cache, use_cache=True,
              return_dict=True)
     return model.lm_head(out.last_hidden_state)

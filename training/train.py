@@ -31,6 +31,7 @@ sys.path.insert(0, HERE)
 import build_model  # noqa: E402
 import data  # noqa: E402
 import metrics  # noqa: E402
+import pretrain_audio  # noqa: E402
 import shared_prefix  # noqa: E402
 
 
@@ -138,6 +139,11 @@ def main():
     ap.add_argument("--train-n", type=int, default=0, help="use only the first N training samples (0: all)")
     ap.add_argument("--val-n", type=int, default=48)
     ap.add_argument("--aux", type=float, default=1.0, help="weight of the auxiliary tower losses (0: off)")
+    ap.add_argument("--pretrain-min", type=float, default=0.0,
+                    help="minutes of audio-tower CTC pretraining before the fine-tune (pretrain_audio.py; in --budget-min)")
+    ap.add_argument("--pretrain-batch", type=int, default=32)
+    ap.add_argument("--pretrain-lr", type=float, default=2e-3)
+    ap.add_argument("--ctc", type=float, default=0.0, help="weight of the CTC loss during the fine-tune (0: off)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -163,6 +169,7 @@ def main():
         train = preprocess(processor, args.data, train_rows, images)
         val = preprocess(processor, args.data, val_rows, images)
         torch.save((train, val), cache)
+    val_clips = ([v["features"] for v in val], [r["phrasing"] for r in val_rows])  # the tower's own check
     val = val[: args.val_n]
     t_prep = time.time() - t_start
     n_params = sum(p.numel() for p in model.parameters())
@@ -174,8 +181,28 @@ def main():
     for it, r in zip(train, train_rows):
         it["aux"] = aux_labels(r)
     hidden = model.config.text_config.hidden_size
+    train_texts = sorted({r["phrasing"] for r in train_rows})
+    ctc_head = pretrain_audio.CTCHead(hidden, pretrain_audio.inventory(train_texts),
+                                      pretrain_audio.word_inventory(train_texts))
     heads = torch.nn.ModuleDict({"audio": torch.nn.Linear(hidden, len(__import__("world").MANEUVERS) + 3),
-                                 "image": torch.nn.Linear(hidden, 4 + 3 + 4)})
+                                 "image": torch.nn.Linear(hidden, 4 + 3 + 4), "ctc": ctc_head})
+    logf = open(os.path.join(args.run, "log.jsonl"), "w")
+    pre_log, t_pre = [], 0.0
+    if args.pretrain_min > 0:
+        t0 = time.time()
+
+        def plog(e):
+            logf.write(json.dumps(e) + "\n")
+            logf.flush()
+            print(json.dumps(e), flush=True)
+
+        pre_log = pretrain_audio.pretrain_audio(
+            model, ctc_head, [it["features"] for it in train], [r["phrasing"] for r in train_rows],
+            args.pretrain_min, batch=args.pretrain_batch, lr=args.pretrain_lr, seed=args.seed, log=plog,
+            val=(val_clips[0][:60], val_clips[1][:60]), every=200)
+        t_pre = time.time() - t0
+        print(f"audio pretraining {t_pre:.0f} s, validation phoneme error rate, words exactly spotted: "
+              f"{pretrain_audio.per(model, ctc_head, *val_clips, words_too=True)}", flush=True)
     decay = [p for n, p in model.named_parameters() if p.dim() >= 2 and "embed" not in n] + list(heads.parameters())
     no_decay = [p for n, p in model.named_parameters() if not (p.dim() >= 2 and "embed" not in n)]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
@@ -192,7 +219,6 @@ def main():
     seen = 0
     run_loss = None
     aux_ema = {}
-    logf = open(os.path.join(args.run, "log.jsonl"), "w")
     while step < args.steps:
         if time.time() - t_start > args.budget_min * 60:
             print(f"wall-clock budget reached at step {step}", flush=True)
@@ -222,6 +248,10 @@ def main():
             parts = {"maneuver": ce(a[:, :nm], y["maneuver"]), "emotion": ce(a[:, nm:], y["emotion"]),
                      "intersection": ce(im[:, :4], y["intersection_m"]), "light": ce(im[:, 4:7], y["light"]),
                      "lead": ce(im[:, 7:], y["lead_m"])}
+            if args.ctc > 0:
+                said = [train_rows[i]["phrasing"] for i in batch_idx]
+                parts["ctc"] = args.ctc / args.aux * ctc_head.loss(pooled["audio_seq"], said)
+                parts["spot"] = args.ctc / args.aux * ctc_head.bow_loss(pooled["audio_seq"], said)
             aux_loss = sum(parts.values())
             aux_ema = {k: v.item() if k not in aux_ema else 0.9 * aux_ema[k] + 0.1 * v.item() for k, v in parts.items()}
         loss = lm_loss + args.aux * aux_loss
@@ -253,10 +283,15 @@ def main():
     t_eval = time.time()
     report, samples = evaluate(model, processor, val_rows, val, args.val_n)
     eval_s = time.time() - t_eval
+    val_per = (pretrain_audio.per(model, ctc_head, *val_clips, words_too=True)
+               if (args.pretrain_min > 0 or args.ctc > 0) else None)
     out = {
         "args": vars(args), "parameters": n_params, "train_samples": len(train), "steps": step,
         "samples_seen": seen, "epochs": round(seen / len(train), 3), "final_loss_ema": run_loss,
-        "preprocess_s": round(t_prep, 1), "train_s": round(train_s, 1), "val_decode_s": round(eval_s, 1),
+        "preprocess_s": round(t_prep, 1), "audio_pretrain_s": round(t_pre, 1),
+        "audio_pretrain_steps": pre_log[-1]["pretrain_step"] if pre_log else 0,
+        "val_phoneme_error_rate_words_exact_end": val_per,
+        "train_s": round(train_s, 1), "val_decode_s": round(eval_s, 1),
         "total_s": round(time.time() - t_start, 1), "torch": torch.__version__, "val": report,
     }
     with open(os.path.join(args.run, "metrics.json"), "w") as f:
