@@ -29,13 +29,18 @@ fn peak_rss() -> u64 {
         * 1024
 }
 
-/// Read bandwidth, bytes/s: the best of three sums over a 1 GiB buffer (one read each).
+/// Read bandwidth, bytes/s: the best of three sums over a 1 GiB buffer, on all of rayon's
+/// threads (as the decode step reads its weights).
 fn read_bandwidth() -> f64 {
+    use rayon::prelude::*;
     let buf = vec![1u64; 1 << 27];
     (0..3)
         .map(|_| {
             let t = Instant::now();
-            let s: u64 = buf.iter().copied().fold(0u64, u64::wrapping_add);
+            let s: u64 = buf
+                .par_chunks(1 << 16)
+                .map(|c| c.iter().copied().fold(0u64, u64::wrapping_add))
+                .reduce(|| 0, u64::wrapping_add);
             std::hint::black_box(s);
             (buf.len() * 8) as f64 / t.elapsed().as_secs_f64()
         })
@@ -43,7 +48,7 @@ fn read_bandwidth() -> f64 {
 }
 
 /// Bytes of the decoder's matrices and LM head per decode step in `quant` (bits per weight:
-/// 32, 8.5, 4.5), plus the f32 norms.
+/// 32; 9 for q8_0 with its f32 scales, `model::q8`; 4.5 for q4k).
 fn weight_bytes(model: &TextModel, quant: Option<Quant>) -> f64 {
     let c = model.config();
     let (h, i, hd) = (c.hidden_size, c.intermediate_size, c.head_dim());
@@ -52,7 +57,7 @@ fn weight_bytes(model: &TextModel, quant: Option<Quant>) -> f64 {
     let weights = (c.num_hidden_layers * per_layer + h * c.vocab_size) as f64;
     let bits = match quant {
         None => 32.0,
-        Some(Quant::Q8_0) => 8.5,
+        Some(Quant::Q8_0) => 9.0,
         Some(Quant::Q4K) => 4.5,
     };
     weights * bits / 8.0
@@ -96,7 +101,9 @@ fn main() {
             &mut cache,
         )
         .expect("prefill");
-    model.logits(&h).expect("logits");
+    // As the pipeline does: the LM head over the last position only.
+    let last = h.narrow(1, prompt.len() - 1, 1).expect("last position");
+    model.logits(&last).expect("logits");
     let prefill_s = t.elapsed().as_secs_f64();
 
     let next = model.embed(&[4242]).expect("embed");

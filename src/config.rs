@@ -168,7 +168,7 @@ impl ThinkerConfig {
         match t.explicit_head_dim {
             Some(0) => return Err("text_config.head_dim must be positive".into()),
             Some(_) => {}
-            None if t.hidden_size % t.num_attention_heads != 0 => {
+            None if !t.hidden_size.is_multiple_of(t.num_attention_heads) => {
                 return Err(format!(
                     "text_config.hidden_size {} is not a multiple of num_attention_heads {} (and there is no head_dim)",
                     t.hidden_size, t.num_attention_heads
@@ -176,13 +176,15 @@ impl ThinkerConfig {
             }
             None => {}
         }
-        if t.head_dim() % 2 != 0 {
+        if !t.head_dim().is_multiple_of(2) {
             return Err(format!(
                 "text_config head_dim {} is odd (rotate-half rope needs an even head_dim)",
                 t.head_dim()
             ));
         }
-        if t.num_key_value_heads == 0 || t.num_attention_heads % t.num_key_value_heads != 0 {
+        if t.num_key_value_heads == 0
+            || !t.num_attention_heads.is_multiple_of(t.num_key_value_heads)
+        {
             return Err(format!(
                 "text_config.num_attention_heads {} is not a multiple of num_key_value_heads {}",
                 t.num_attention_heads, t.num_key_value_heads
@@ -209,7 +211,7 @@ impl ThinkerConfig {
             parse_activation(name).map_err(|e| format!("{field}: {e}"))?;
         }
         let v = &self.vision_config;
-        if v.num_heads == 0 || v.hidden_size % v.num_heads != 0 {
+        if v.num_heads == 0 || !v.hidden_size.is_multiple_of(v.num_heads) {
             return Err(format!(
                 "vision_config.hidden_size {} is not a multiple of num_heads {}",
                 v.hidden_size, v.num_heads
@@ -233,7 +235,7 @@ impl ThinkerConfig {
             ));
         }
         let a = &self.audio_config;
-        if a.encoder_attention_heads == 0 || a.d_model % a.encoder_attention_heads != 0 {
+        if a.encoder_attention_heads == 0 || !a.d_model.is_multiple_of(a.encoder_attention_heads) {
             return Err(format!(
                 "audio_config.d_model {} is not a multiple of encoder_attention_heads {}",
                 a.d_model, a.encoder_attention_heads

@@ -164,7 +164,7 @@ impl LogMelSpectrogram {
         let (head, tail) = self.signal_frames(signal.samples.len());
         let done = raw.len() / n_mels;
         assert!(
-            raw.len() % n_mels == 0 && done <= head.end,
+            raw.len().is_multiple_of(n_mels) && done <= head.end,
             "raw holds whole frames, and only frames that see the clip"
         );
         self.raw_frames(&signal, done..head.end, raw);

@@ -190,7 +190,7 @@ fn decode_wav<R: Read + Seek>(
             })
         }
     };
-    if interleaved.len() % channels != 0 {
+    if !interleaved.len().is_multiple_of(channels) {
         return Err(AudioError::Truncated {
             origin: origin.into(),
             message: "the last frame is incomplete".into(),
@@ -275,7 +275,7 @@ pub fn decode_pcm(
         });
     }
     let frame = format.bytes_per_sample() * channels as usize;
-    if bytes.len() % frame != 0 {
+    if !bytes.len().is_multiple_of(frame) {
         return Err(AudioError::PartialFrame {
             origin: origin.into(),
             len: bytes.len(),

@@ -266,7 +266,7 @@ impl AudioEncoder {
 
 fn validate(cfg: &AudioConfig) -> Result<(), AudioEncoderError> {
     let bad = |field, message: String| Err(AudioEncoderError::Config { field, message });
-    if cfg.d_model < 4 || cfg.d_model % 2 != 0 {
+    if cfg.d_model < 4 || !cfg.d_model.is_multiple_of(2) {
         return bad(
             "d_model",
             format!(
@@ -275,7 +275,8 @@ fn validate(cfg: &AudioConfig) -> Result<(), AudioEncoderError> {
             ),
         );
     }
-    if cfg.encoder_attention_heads == 0 || cfg.d_model % cfg.encoder_attention_heads != 0 {
+    if cfg.encoder_attention_heads == 0 || !cfg.d_model.is_multiple_of(cfg.encoder_attention_heads)
+    {
         return bad(
             "encoder_attention_heads",
             format!(

@@ -9,11 +9,12 @@
 
 use std::sync::Arc;
 
-use candle_core::quantized::k_quants::{BlockQ4K, BlockQ8_0, GgmlType};
+use candle_core::quantized::k_quants::{BlockQ4K, GgmlType};
 use candle_core::quantized::{QMatMul, QTensor};
 use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::q8::{self, Q8Rows};
 use super::quant::Quant;
 
 /// Up to this many input rows take the GEMV path (a batched decode step of the default
@@ -46,8 +47,8 @@ enum Weights {
 /// A quantized `[n, k]` weight.
 #[derive(Debug, Clone)]
 enum QuantWeight {
-    /// On the CPU: the blocks row by row, multiplied here on rayon's threads with candle's
-    /// block dot products (AVX2 at run time). candle's own `QMatMul` runs on a second, spinning
+    /// On the CPU: the blocks row by row, multiplied here on rayon's threads with block dot
+    /// products (`model::q8` for q8_0, candle's for q4k). candle's own `QMatMul` runs on a second, spinning
     /// thread pool that collapses when rayon's workers share the cores (EchoVLA-mini on this
     /// 2-core machine: 24 tokens/s through it, benches/RESULTS.md).
     Cpu {
@@ -61,18 +62,21 @@ enum QuantWeight {
 
 #[derive(Debug)]
 enum CpuBlocks {
-    Q8_0(Vec<BlockQ8_0>),
+    /// Our own q8_0 layout and kernels (`model::q8`: AVX-512BW).
+    Q8_0(Q8Rows),
     Q4K(Vec<BlockQ4K>),
 }
 
 impl CpuBlocks {
     fn to_float(&self, len: usize) -> Vec<f32> {
-        let mut out = vec![0f32; len];
         match self {
-            CpuBlocks::Q8_0(b) => BlockQ8_0::to_float(b, &mut out),
-            CpuBlocks::Q4K(b) => BlockQ4K::to_float(b, &mut out),
+            CpuBlocks::Q8_0(rows) => rows.to_float(),
+            CpuBlocks::Q4K(b) => {
+                let mut out = vec![0f32; len];
+                BlockQ4K::to_float(b, &mut out);
+                out
+            }
         }
-        out
     }
 }
 
@@ -102,7 +106,7 @@ impl Linear {
         let blocks = if weight.device().is_cpu() {
             let (n, k) = weight.dims2()?;
             let rows = match quant {
-                Quant::Q8_0 => CpuBlocks::Q8_0(quantize_weight(weight)?),
+                Quant::Q8_0 => CpuBlocks::Q8_0(quantize_weight_q8(weight)?),
                 Quant::Q4K => CpuBlocks::Q4K(quantize_weight(weight)?),
             };
             QuantWeight::Cpu {
@@ -264,21 +268,42 @@ fn quantize_rows<T: GgmlType>(flat: &[f32]) -> Vec<T> {
     blocks
 }
 
-/// A `[n, k]` weight in blocks of `T`, converted a slab of rows at a time: the float copy that
-/// the conversion reads is never more than ~32 MB (an LM head of 151k × 2048 is 1.2 GB).
-fn quantize_weight<T: GgmlType>(weight: &Tensor) -> Result<Vec<T>> {
+/// Calls `f` on the rows of a `[n, k]` weight in floats, a slab at a time: the float copy that a
+/// conversion reads is never more than ~32 MB (an LM head of 151k × 2048 is 1.2 GB).
+fn for_each_slab(weight: &Tensor, mut f: impl FnMut(&[f32])) -> Result<()> {
     let (n, k) = weight.dims2()?;
     let slab = ((32 << 20) / (4 * k.max(1))).max(1);
-    let mut blocks = Vec::with_capacity(n * k / T::BLCK_SIZE);
     for start in (0..n).step_by(slab) {
-        let rows = weight
+        let values = weight
             .narrow(0, start, slab.min(n - start))?
             .to_dtype(DType::F32)?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        blocks.extend(quantize_rows::<T>(&rows));
+        f(&values);
     }
+    Ok(())
+}
+
+/// A `[n, k]` weight in blocks of `T`.
+fn quantize_weight<T: GgmlType>(weight: &Tensor) -> Result<Vec<T>> {
+    let mut blocks = Vec::with_capacity(weight.elem_count() / T::BLCK_SIZE);
+    for_each_slab(weight, |rows| blocks.extend(quantize_rows::<T>(rows)))?;
     Ok(blocks)
+}
+
+/// A `[n, k]` weight in our q8 layout.
+fn quantize_weight_q8(weight: &Tensor) -> Result<Q8Rows> {
+    let mut rows = Q8Rows::with_width(weight.dim(1)?);
+    for_each_slab(weight, |values| rows.push_rows(values))?;
+    Ok(rows)
+}
+
+/// `x [rows, k] · Wᵀ` for `W` in our q8 layout: the inputs quantized once, one row dot product
+/// per (output, input) pair.
+fn q8_matmul(x: &[f32], w: &Q8Rows, n: usize, k: usize) -> Vec<f32> {
+    let xq = Q8Rows::quantize(x, k);
+    let dot = q8::row_dot();
+    by_outputs(xq.rows(), n, |j, r| dot(w, j, &xq, r))
 }
 
 /// `x [rows, k] · Wᵀ` for `W` in blocks of `T`: the inputs quantized once to the blocks' dot
@@ -307,7 +332,9 @@ impl QuantWeight {
             candle_core::bail!("quantized linear: input {dims:?} against weight [{n}, {k}]")
         }
         let inputs = x.elem_count() / k.max(1);
-        if inputs > GEMV_MAX_ROWS {
+        // q8_0 multiplies in 8 bits at any row count (its AVX-512 dot products beat expanding
+        // the weight); q4k expands it for a prefill.
+        if inputs > GEMV_MAX_ROWS && !matches!(rows.as_ref(), CpuBlocks::Q8_0(_)) {
             // A prefill: the weight back in floats once for all rows, through candle's GEMM
             // (O(n·k) to expand against O(rows·n·k) to multiply).
             let w = Tensor::from_vec(rows.to_float(n * k), (n, k), x.device())?;
@@ -315,7 +342,7 @@ impl QuantWeight {
         }
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
         let out = match rows.as_ref() {
-            CpuBlocks::Q8_0(w) => quant_matmul(&xs, w, n, k),
+            CpuBlocks::Q8_0(w) => q8_matmul(&xs, w, n, k),
             CpuBlocks::Q4K(w) => quant_matmul(&xs, w, n, k),
         };
         let mut out_dims = dims;

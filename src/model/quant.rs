@@ -1,7 +1,9 @@
 //! Weight quantization at load (`--quant q8_0|q4k`): the decoder's projections and the LM head are
 //! converted from the checkpoint's floats to GGML blocks as each layer is built (so the float copy
-//! of the whole decoder is never resident), and multiplied by candle's quantized matmul, which
-//! quantizes the activations to 8 bits and picks its AVX2/AVX-512 kernels at run time.
+//! of the whole decoder is never resident). On the CPU the activations are quantized to 8 bits
+//! once per product and each output is a block dot product on rayon's threads: q8_0 with this
+//! project's AVX-512BW kernel (`model::q8`), q4k with candle's (AVX2, chosen at run time); other
+//! devices use candle's quantized matmul.
 //!
 //! The towers, the embedding and the norms stay in floats: they are a small share of the bytes
 //! and of the decode time, and the embedding is a row lookup.
@@ -14,7 +16,7 @@ use candle_core::quantized::GgmlDType;
 /// A weight format for the decoder's matrices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Quant {
-    /// 8-bit weights, one f16 scale per 32 (8.5 bits per weight).
+    /// 8-bit weights, one scale per 32 (f32 here, f16 in GGML: 9 / 8.5 bits per weight).
     Q8_0,
     /// 4-bit k-quants, super-blocks of 256 with 6-bit scales (4.5 bits per weight).
     Q4K,

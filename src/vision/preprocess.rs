@@ -107,11 +107,11 @@ pub(crate) fn patchify(
         settings.temporal_patch_size,
     );
     assert!(
-        frames.len() % t == 0,
+        frames.len().is_multiple_of(t),
         "frame count is a multiple of temporal_patch_size"
     );
     assert!(
-        height % (p * m) == 0 && width % (p * m) == 0,
+        height.is_multiple_of(p * m) && width.is_multiple_of(p * m),
         "frame sides are multiples of patch_size·merge_size"
     );
     let (gh, gw) = (height / p, width / p);

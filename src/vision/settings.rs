@@ -163,7 +163,7 @@ impl PatchSettings {
     ) -> Result<(usize, usize), VisionError> {
         let factor = self.factor();
         if self.filter.is_none() {
-            if height % factor != 0 || width % factor != 0 {
+            if !height.is_multiple_of(factor) || !width.is_multiple_of(factor) {
                 return Err(VisionError::Config {
                     origin: origin.to_string(),
                     field: "do_resize".into(),

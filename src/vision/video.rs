@@ -175,7 +175,7 @@ impl VideoProcessor {
         let mut refs: Vec<&[u8]> = resized.iter().map(Vec::as_slice).collect();
         // `patchify`: pad to a multiple of T by repeating the last frame.
         let last = *refs.last().expect("at least one frame was checked above");
-        while refs.len() % t != 0 {
+        while !refs.len().is_multiple_of(t) {
             refs.push(last);
         }
         let lut = s.lookup(NormalizeOrder::Fused);
