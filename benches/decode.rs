@@ -71,22 +71,13 @@ fn decode_step(c: &mut Criterion) {
         match &float_logits {
             None => float_logits = Some(logits),
             Some(want) => {
-                let err = ((&logits - want)
-                    .and_then(|d| d.sqr())
-                    .and_then(|d| d.sum_all()))
-                .and_then(|d| d.to_scalar::<f32>())
-                .expect("diff")
-                    / want
-                        .sqr()
-                        .and_then(|d| d.sum_all())
-                        .and_then(|d| d.to_scalar::<f32>())
-                        .expect("norm");
+                let err = echovla::tensor_util::rel_l2(&logits, want).expect("rel L2");
                 let same_argmax = logits.argmax(0).and_then(|a| a.to_scalar::<u32>()).ok()
                     == want.argmax(0).and_then(|a| a.to_scalar::<u32>()).ok();
                 eprintln!(
                     "{}: logits rel L2 vs f32 {:.2e}, same argmax {same_argmax}",
                     quant.map_or("f32", Quant::name),
-                    err.sqrt()
+                    err
                 );
             }
         }

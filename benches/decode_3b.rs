@@ -18,15 +18,11 @@ use echovla::model::quant::Quant;
 use echovla::model::text::{Positions3, TextModel};
 use echovla::weights::random::RandomBackend;
 
+#[path = "support/rss.rs"]
+mod rss;
+
 fn peak_rss() -> u64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find(|l| l.starts_with("VmHWM:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse::<u64>().ok())
-        .unwrap_or(0)
-        * 1024
+    rss::status_bytes("/proc/self/status", "VmHWM:")
 }
 
 /// Read bandwidth, bytes/s: the best of three sums over a 1 GiB buffer, on all of rayon's

@@ -22,14 +22,11 @@ use echovla::weights::LoadOptions;
 #[path = "support/mid.rs"]
 mod mid;
 
-fn status_kb(field: &str) -> u64 {
-    std::fs::read_to_string("/proc/self/status")
-        .unwrap_or_default()
-        .lines()
-        .find(|l| l.starts_with(field))
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0)
+#[path = "support/rss.rs"]
+mod rss;
+
+fn status(field: &str) -> u64 {
+    rss::status_bytes("/proc/self/status", field)
 }
 
 /// The mid-size thinker with random weights, saved in the thinker-only layout with the real
@@ -61,16 +58,9 @@ fn weight_bytes(dir: &Path) -> u64 {
 }
 
 fn child(loader: &str, dir: &Path) {
-    let before = status_kb("VmRSS:");
+    let before = status("VmRSS:");
     // Measured while what was loaded is still alive.
-    let report = || {
-        println!(
-            "{} {} {}",
-            before * 1024,
-            status_kb("VmHWM:") * 1024,
-            status_kb("VmRSS:") * 1024
-        )
-    };
+    let report = || println!("{} {} {}", before, status("VmHWM:"), status("VmRSS:"));
     match loader {
         "echovla" => {
             let p = Pipeline::load(

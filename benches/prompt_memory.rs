@@ -13,20 +13,13 @@ use echovla::pipeline::Pipeline;
 
 #[path = "support/mid.rs"]
 mod mid;
+#[path = "support/rss.rs"]
+mod rss;
 
 /// `VmRSS` and `VmHWM` of this process, in bytes.
 fn rss_and_peak() -> (u64, u64) {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let field = |name: &str| -> u64 {
-        status
-            .lines()
-            .find(|l| l.starts_with(name))
-            .and_then(|l| l.split_whitespace().nth(1))
-            .and_then(|v| v.parse::<u64>().ok())
-            .unwrap_or(0)
-            * 1024
-    };
-    (field("VmRSS:"), field("VmHWM:"))
+    let status = |field| rss::status_bytes("/proc/self/status", field);
+    (status("VmRSS:"), status("VmHWM:"))
 }
 
 fn reset_peak() {

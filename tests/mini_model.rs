@@ -11,10 +11,8 @@ use std::ops::ControlFlow;
 use std::sync::OnceLock;
 
 use candle_core::Device;
-use common::fixture;
-use echovla::pipeline::request::{AudioInput, EncodedMedia, PlanInputs, PlanRequest};
+use common::{mini_request, mini_samples};
 use echovla::pipeline::{Pipeline, PlanOutput};
-use echovla::plan::ego::EgoState;
 use echovla::plan::intent::same_meta_action;
 use echovla::plan::Emotion;
 use echovla::weights::LoadOptions;
@@ -28,38 +26,9 @@ fn mini() -> &'static Pipeline {
     })
 }
 
-fn samples() -> Vec<Value> {
-    std::fs::read_to_string(fixture("mini/samples.jsonl"))
-        .expect("tests/fixtures/mini/samples.jsonl")
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| serde_json::from_str(l).expect("a JSON line"))
-        .collect()
-}
-
 fn plan(sample: &Value) -> PlanOutput {
-    let file = |key: &str| {
-        let name = sample[key].as_str().expect("a file name");
-        EncodedMedia {
-            bytes: std::fs::read(fixture(&format!("mini/{name}"))).expect("fixture file"),
-            origin: name.into(),
-        }
-    };
-    let ego: Option<EgoState> = sample
-        .get("ego")
-        .filter(|e| !e.is_null())
-        .map(|e| serde_json::from_value(e.clone()).expect("an ego state"));
-    let req = PlanRequest {
-        image: Some(file("image")),
-        audio: Some(AudioInput::Wav(file("audio"))),
-        inputs: PlanInputs {
-            ego,
-            ..Default::default()
-        },
-        ..Default::default()
-    };
     mini()
-        .plan(&req, |_| ControlFlow::Continue(()))
+        .plan(&mini_request(sample), |_| ControlFlow::Continue(()))
         .expect("a plan")
 }
 
@@ -96,7 +65,7 @@ fn fields(text: &str) -> (Option<String>, Option<Emotion>) {
 
 #[test]
 fn held_out_plans_parse_and_say_what_transformers_says() {
-    for s in samples() {
+    for s in mini_samples() {
         let out = plan(&s);
         let token = s["token"].as_str().unwrap_or("?");
         assert!(
@@ -139,7 +108,7 @@ fn held_out_plans_parse_and_say_what_transformers_says() {
 
 #[test]
 fn plans_go_the_commanded_way() {
-    let samples = samples();
+    let samples = mini_samples();
     let one = |r: &str| {
         let s = samples
             .iter()

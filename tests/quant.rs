@@ -9,12 +9,11 @@ mod common;
 use std::ops::ControlFlow;
 
 use candle_core::Device;
-use common::fixture;
+use common::{fixture, mini_request, mini_samples};
 use echovla::model::quant::Quant;
-use echovla::pipeline::request::{AudioInput, EncodedMedia, PlanRequest};
+use echovla::pipeline::request::PlanRequest;
 use echovla::pipeline::Pipeline;
 use echovla::weights::LoadOptions;
-use serde_json::Value;
 
 fn open(model: Option<&str>, quant: Option<Quant>) -> Pipeline {
     let opts = LoadOptions {
@@ -25,25 +24,7 @@ fn open(model: Option<&str>, quant: Option<Quant>) -> Pipeline {
 }
 
 fn requests() -> Vec<PlanRequest> {
-    let text = std::fs::read_to_string(fixture("mini/samples.jsonl")).expect("samples.jsonl");
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| {
-            let sample: Value = serde_json::from_str(l).expect("a JSON line");
-            let file = |key: &str| {
-                let name = sample[key].as_str().expect("a file name");
-                EncodedMedia {
-                    bytes: std::fs::read(fixture(&format!("mini/{name}"))).expect("fixture"),
-                    origin: name.into(),
-                }
-            };
-            PlanRequest {
-                image: Some(file("image")),
-                audio: Some(AudioInput::Wav(file("audio"))),
-                ..Default::default()
-            }
-        })
-        .collect()
+    mini_samples().iter().map(mini_request).collect()
 }
 
 /// Generated ids, and the plan's (meta action, emotion).

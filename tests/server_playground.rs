@@ -8,17 +8,8 @@ mod server_support;
 use std::time::Duration;
 
 use echovla::server::{ApiKey, ServerConfig};
-use server_support::{Scripted, TestServer};
+use server_support::{scripted, TestServer};
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-
-fn scripted() -> impl FnOnce() -> Result<Scripted, String> {
-    || {
-        Ok(Scripted {
-            tokens: 2,
-            delay: Duration::ZERO,
-        })
-    }
-}
 
 struct Fetched {
     status: u16,
@@ -83,7 +74,7 @@ fn expected_type(path: &str) -> &'static str {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_page_and_everything_it_references_are_served_under_a_strict_csp() {
-    let server = TestServer::start(ServerConfig::default(), scripted()).await;
+    let server = TestServer::start(ServerConfig::default(), scripted(2, Duration::ZERO)).await;
     let page = fetch(&server, "/").await;
     assert_eq!(page.status, 200);
     assert_eq!(page.content_type, "text/html; charset=utf-8");
@@ -160,7 +151,7 @@ async fn no_playground_means_a_json_404_at_the_root() {
         playground: false,
         ..ServerConfig::default()
     };
-    let server = TestServer::start(config, scripted()).await;
+    let server = TestServer::start(config, scripted(2, Duration::ZERO)).await;
     for path in ["/", "/playground/app.js"] {
         let r = fetch(&server, path).await;
         assert_eq!(r.status, 404, "{path}");
@@ -175,7 +166,7 @@ async fn with_an_api_key_the_page_opens_and_its_websocket_carries_the_key_as_a_s
         api_key: ApiKey::new(Some("s3cret")),
         ..ServerConfig::default()
     };
-    let server = TestServer::start(config, scripted()).await;
+    let server = TestServer::start(config, scripted(2, Duration::ZERO)).await;
     assert_eq!(fetch(&server, "/").await.status, 200);
     assert_eq!(fetch(&server, "/playground/app.js").await.status, 200);
     assert_eq!(fetch(&server, "/v1/models").await.status, 401);

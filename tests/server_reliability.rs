@@ -17,14 +17,10 @@ use echovla::server::{ApiKey, Limits, ServerConfig};
 use reqwest::multipart::Form;
 use serde_json::{json, Value};
 use server_support::{
-    checked_json, load_tiny_omni, metric, wait_metric, wav_bytes, Scripted, Spec, TestServer,
+    checked_json, load_tiny_omni, metric, scripted, wait_metric, wav_bytes, Spec, TestServer,
 };
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use ws_support::{fixture, Client, Ended, WsSpec, IMAGE, SHORT};
-
-fn scripted(tokens: usize, delay: Duration) -> impl FnOnce() -> Result<Scripted, String> {
-    move || Ok(Scripted { tokens, delay })
-}
 
 fn message(body: &Value) -> &str {
     body["error"]["message"].as_str().unwrap_or_default()

@@ -1,4 +1,4 @@
-//! Resident-set readings for the server benches: one reading of a `/proc/<pid>/status`, and a
+//! Resident-set readings for the benches: one reading of a `/proc/<pid>/status`, and a
 //! sampler that keeps the peak while a run goes on.
 #![allow(dead_code)]
 
@@ -9,10 +9,16 @@ use std::time::Duration;
 /// `VmRSS` of a `/proc/<pid>/status` file (`/proc/self/status` for this process), bytes; 0 when
 /// unreadable.
 pub fn rss_of(status_path: &str) -> u64 {
+    status_bytes(status_path, "VmRSS:")
+}
+
+/// One kB field (`"VmRSS:"`, `"VmHWM:"`) of a `/proc/<pid>/status` file, in bytes; 0 when
+/// unreadable.
+pub fn status_bytes(status_path: &str, field: &str) -> u64 {
     std::fs::read_to_string(status_path)
         .unwrap_or_default()
         .lines()
-        .find(|l| l.starts_with("VmRSS:"))
+        .find(|l| l.starts_with(field))
         .and_then(|l| l.split_whitespace().nth(1))
         .and_then(|v| v.parse::<u64>().ok())
         .unwrap_or(0)

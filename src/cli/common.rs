@@ -22,8 +22,8 @@ pub struct ModelArgs {
     /// PEFT LoRA adapter directory merged into the weights at load.
     #[arg(long)]
     pub lora: Option<std::path::PathBuf>,
-    /// Quantize the decoder's matrices and the LM head at load: q8_0 or q4k (GGML blocks,
-    /// candle's quantized matmul). The towers and the embedding stay in floats.
+    /// Quantize the decoder's matrices and the LM head at load: q8_0 or q4k (8- or 4.5-bit
+    /// blocks). The towers and the embedding stay in floats.
     #[arg(long)]
     pub quant: Option<String>,
 }

@@ -38,7 +38,7 @@ enum Weights {
     },
     /// GGML blocks (`--quant`).
     Quantized {
-        blocks: QuantWeight,
+        weight: QuantWeight,
         bias: Option<Tensor>,
         quant: Quant,
     },
@@ -52,7 +52,7 @@ enum QuantWeight {
     /// thread pool that collapses when rayon's workers share the cores (EchoVLA-mini on this
     /// 2-core machine: 24 tokens/s through it, benches/RESULTS.md).
     Cpu {
-        rows: Arc<CpuBlocks>,
+        blocks: Arc<CpuBlocks>,
         n: usize,
         k: usize,
     },
@@ -98,19 +98,18 @@ impl Linear {
         let Weights::Dense { inner, .. } = &self.weights else {
             return Ok(self);
         };
-        let (_, k) = inner.weight().dims2()?;
-        if k % quant.block_size() != 0 {
+        let weight = inner.weight();
+        let (n, k) = weight.dims2()?;
+        if !k.is_multiple_of(quant.block_size()) {
             return Ok(self);
         }
-        let weight = inner.weight();
-        let blocks = if weight.device().is_cpu() {
-            let (n, k) = weight.dims2()?;
-            let rows = match quant {
+        let quantized = if weight.device().is_cpu() {
+            let blocks = match quant {
                 Quant::Q8_0 => CpuBlocks::Q8_0(quantize_weight_q8(weight)?),
                 Quant::Q4K => CpuBlocks::Q4K(quantize_weight(weight)?),
             };
             QuantWeight::Cpu {
-                rows: Arc::new(rows),
+                blocks: Arc::new(blocks),
                 n,
                 k,
             }
@@ -122,7 +121,7 @@ impl Linear {
         };
         Ok(Self {
             weights: Weights::Quantized {
-                blocks,
+                weight: quantized,
                 bias: inner.bias().cloned(),
                 quant,
             },
@@ -150,8 +149,8 @@ impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (inner, gemv) = match &self.weights {
             Weights::Dense { inner, gemv } => (inner, *gemv),
-            Weights::Quantized { blocks, bias, .. } => {
-                let y = blocks.forward(&x.to_dtype(DType::F32)?)?;
+            Weights::Quantized { weight, bias, .. } => {
+                let y = weight.forward(&x.to_dtype(DType::F32)?)?;
                 let y = match bias {
                     Some(b) => y.broadcast_add(&b.to_dtype(DType::F32)?)?,
                     None => y,
@@ -323,9 +322,9 @@ fn quant_matmul<T: GgmlType>(x: &[f32], w: &[T], n: usize, k: usize) -> Vec<f32>
 
 impl QuantWeight {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (rows, n, k) = match self {
+        let (blocks, n, k) = match self {
             QuantWeight::Device(matmul) => return matmul.forward(&x.contiguous()?),
-            QuantWeight::Cpu { rows, n, k } => (rows, *n, *k),
+            QuantWeight::Cpu { blocks, n, k } => (blocks.as_ref(), *n, *k),
         };
         let dims = x.dims().to_vec();
         if dims.last() != Some(&k) {
@@ -334,14 +333,14 @@ impl QuantWeight {
         let inputs = x.elem_count() / k.max(1);
         // q8_0 multiplies in 8 bits at any row count (its AVX-512 dot products beat expanding
         // the weight); q4k expands it for a prefill.
-        if inputs > GEMV_MAX_ROWS && !matches!(rows.as_ref(), CpuBlocks::Q8_0(_)) {
+        if inputs > GEMV_MAX_ROWS && !matches!(blocks, CpuBlocks::Q8_0(_)) {
             // A prefill: the weight back in floats once for all rows, through candle's GEMM
             // (O(n·k) to expand against O(rows·n·k) to multiply).
-            let w = Tensor::from_vec(rows.to_float(n * k), (n, k), x.device())?;
+            let w = Tensor::from_vec(blocks.to_float(n * k), (n, k), x.device())?;
             return candle_nn::Linear::new(w, None).forward(x);
         }
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
-        let out = match rows.as_ref() {
+        let out = match blocks {
             CpuBlocks::Q8_0(w) => q8_matmul(&xs, w, n, k),
             CpuBlocks::Q4K(w) => quant_matmul(&xs, w, n, k),
         };
@@ -412,15 +411,7 @@ mod tests {
     }
 
     fn rel_l2(a: &Tensor, b: &Tensor) -> f32 {
-        let d = (a - b)
-            .and_then(|d| d.sqr())
-            .and_then(|d| d.sum_all())
-            .and_then(|d| d.to_scalar::<f32>());
-        let n = b
-            .sqr()
-            .and_then(|d| d.sum_all())
-            .and_then(|d| d.to_scalar::<f32>());
-        (d.expect("diff") / n.expect("norm")).sqrt()
+        crate::tensor_util::rel_l2(a, b).expect("rel L2") as f32
     }
 
     #[test]

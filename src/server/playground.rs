@@ -19,55 +19,48 @@ struct Asset {
     body: &'static [u8],
 }
 
+/// An [`Asset`] named `name`, read at build time from `path` (relative to this file).
+macro_rules! asset {
+    ($name:literal, $content_type:expr, $path:literal) => {
+        Asset {
+            name: $name,
+            content_type: $content_type,
+            body: include_bytes!($path),
+        }
+    };
+}
+
+const JS: &str = "text/javascript; charset=utf-8";
+
 /// The files under `/playground/`; `index.html` is also `/`.
 const ASSETS: &[Asset] = &[
-    Asset {
-        name: "index.html",
-        content_type: "text/html; charset=utf-8",
-        body: include_bytes!("playground/index.html"),
-    },
-    Asset {
-        name: "style.css",
-        content_type: "text/css; charset=utf-8",
-        body: include_bytes!("playground/style.css"),
-    },
-    Asset {
-        name: "app.js",
-        content_type: "text/javascript; charset=utf-8",
-        body: include_bytes!("playground/app.js"),
-    },
-    Asset {
-        name: "session.js",
-        content_type: "text/javascript; charset=utf-8",
-        body: include_bytes!("playground/session.js"),
-    },
-    Asset {
-        name: "draw.js",
-        content_type: "text/javascript; charset=utf-8",
-        body: include_bytes!("playground/draw.js"),
-    },
-    Asset {
-        name: "capture-worklet.js",
-        content_type: "text/javascript; charset=utf-8",
-        body: include_bytes!("playground/capture-worklet.js"),
-    },
-    Asset {
-        name: "icon.svg",
-        content_type: "image/svg+xml",
-        body: include_bytes!("playground/icon.svg"),
-    },
+    asset!(
+        "index.html",
+        "text/html; charset=utf-8",
+        "playground/index.html"
+    ),
+    asset!(
+        "style.css",
+        "text/css; charset=utf-8",
+        "playground/style.css"
+    ),
+    asset!("app.js", JS, "playground/app.js"),
+    asset!("session.js", JS, "playground/session.js"),
+    asset!("draw.js", JS, "playground/draw.js"),
+    asset!("capture-worklet.js", JS, "playground/capture-worklet.js"),
+    asset!("icon.svg", "image/svg+xml", "playground/icon.svg"),
     // The bundled model's example (a synthetic-world frame and an urgent "Turn left at the
     // intersection."), so that the page plans something before the user brings anything.
-    Asset {
-        name: "example.jpg",
-        content_type: "image/jpeg",
-        body: include_bytes!("../../models/echovla-mini/examples/front_camera.jpg"),
-    },
-    Asset {
-        name: "example.wav",
-        content_type: "audio/wav",
-        body: include_bytes!("../../models/echovla-mini/examples/turn_left_urgent.wav"),
-    },
+    asset!(
+        "example.jpg",
+        "image/jpeg",
+        "../../models/echovla-mini/examples/front_camera.jpg"
+    ),
+    asset!(
+        "example.wav",
+        "audio/wav",
+        "../../models/echovla-mini/examples/turn_left_urgent.wav"
+    ),
 ];
 
 /// The page's Content-Security-Policy.

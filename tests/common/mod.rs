@@ -32,3 +32,38 @@ pub fn reference(rel: &str) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(&path, &Device::Cpu)
         .unwrap_or_else(|e| panic!("cannot load reference {}: {e}", path.display()))
 }
+
+/// The held-out EchoVLA-mini samples of `tests/fixtures/mini/samples.jsonl`.
+pub fn mini_samples() -> Vec<serde_json::Value> {
+    std::fs::read_to_string(fixture("mini/samples.jsonl"))
+        .expect("tests/fixtures/mini/samples.jsonl")
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).expect("a JSON line"))
+        .collect()
+}
+
+/// The driving request of one [`mini_samples`] row: its camera frame, its speech, its ego state.
+pub fn mini_request(sample: &serde_json::Value) -> echovla::pipeline::request::PlanRequest {
+    use echovla::pipeline::request::{AudioInput, EncodedMedia, PlanInputs, PlanRequest};
+    let file = |key: &str| {
+        let name = sample[key].as_str().expect("a file name");
+        EncodedMedia {
+            bytes: std::fs::read(fixture(&format!("mini/{name}"))).expect("fixture file"),
+            origin: name.into(),
+        }
+    };
+    let ego = sample
+        .get("ego")
+        .filter(|e| !e.is_null())
+        .map(|e| serde_json::from_value(e.clone()).expect("an ego state"));
+    PlanRequest {
+        image: Some(file("image")),
+        audio: Some(AudioInput::Wav(file("audio"))),
+        inputs: PlanInputs {
+            ego,
+            ..Default::default()
+        },
+        ..Default::default()
+    }
+}

@@ -335,6 +335,11 @@ pub struct Scripted {
     pub delay: Duration,
 }
 
+/// A loader for [`TestServer::start`]: a [`Scripted`] backend of `tokens` tokens, `delay` apart.
+pub fn scripted(tokens: usize, delay: Duration) -> impl FnOnce() -> Result<Scripted, String> {
+    move || Ok(Scripted { tokens, delay })
+}
+
 impl Backend for Scripted {
     fn model_name(&self) -> String {
         "scripted".into()
