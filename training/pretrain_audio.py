@@ -127,6 +127,20 @@ def spec_augment(feats, rng, n_freq=2, max_freq=16, n_time=2, max_time=12):
     return f
 
 
+def freq_warp(feats, rng, max_warp=0.12):
+    """feats [128, n]: the mel axis stretched by a random factor in 1 ± max_warp (linear interpolation) — a
+    cheap vocal-tract-length perturbation: a voice with other formants, so the tower hears words, not the
+    training voices' spectra."""
+    a = 1.0 + rng.uniform(-max_warp, max_warp)
+    n = feats.shape[0]
+    src = (torch.arange(n, dtype=torch.float32) / a).clamp(0, n - 1)
+    lo = src.floor().long()
+    hi = (lo + 1).clamp(max=n - 1)
+    w = (src - lo).unsqueeze(1)
+    f = feats.float()
+    return f[lo] * (1 - w) + f[hi] * w
+
+
 def tower_outputs(model, feats_list):
     """The audio tower on a list of [128, n] features: per-clip [T_i, out_dim] (as the decoder receives)."""
     F = max(f.shape[1] for f in feats_list)
@@ -160,8 +174,9 @@ def per(model, head, feats_list, texts, batch=32, words_too=False):
 
 
 def pretrain_audio(model, head, feats, texts, minutes, batch=32, lr=2e-3, warmup=50, seed=0, log=None,
-                   val=None, every=100, bow=1.0):
-    """Train the audio tower + CTC head for `minutes` of wall clock (cosine over the time). Returns the log."""
+                   val=None, every=100, bow=1.0, warp=False):
+    """Train the audio tower + CTC head for `minutes` of wall clock (cosine over the time). Returns the log.
+    warp: also perturb each clip's mel axis (freq_warp) before the SpecAugment masks."""
     rng = random.Random(seed)
     params = list(model.model.audio_tower.parameters()) + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.98), weight_decay=0.01)
@@ -179,7 +194,7 @@ def pretrain_audio(model, head, feats, texts, minutes, batch=32, lr=2e-3, warmup
         cur = lr * (step + 1) / warmup if step < warmup else lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * u)))
         for g in opt.param_groups:
             g["lr"] = cur
-        seqs = tower_outputs(model, [spec_augment(feats[i], rng) for i in idx])
+        seqs = tower_outputs(model, [spec_augment(freq_warp(feats[i], rng) if warp else feats[i], rng) for i in idx])
         ctc = head.loss(seqs, [texts[i] for i in idx])
         spot = head.bow_loss(seqs, [texts[i] for i in idx])
         loss = ctc + bow * spot

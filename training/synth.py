@@ -73,13 +73,12 @@ def draw_triple(split, index, seed, **overrides):
     maneuver = rng.choice(world.MANEUVERS)
     scene = world.sample_scene(rng, maneuver)
     test = split == "test"
-    phrasings = (world.TEST_PHRASINGS if test else world.TRAIN_PHRASINGS)[maneuver]
     voices = world.TEST_VOICES if test else world.TRAIN_VOICES
     with_ego = rng.random() < 0.75
     # (the test split draws exactly as before the phrasing/voice pools of train grew: same seed, same test set)
     d = {
         "maneuver": maneuver, "scene": scene,
-        "phrasing": rng.choice(phrasings),
+        "phrasing": rng.choice(world.TEST_PHRASINGS[maneuver]) if test else world.train_phrasing(rng, maneuver),
         "voice": rng.choice(voices),
         "rate": rng.choice(world.RATES if test else world.TRAIN_RATES),
         "pitch": rng.choice(world.PITCHES if test else world.TRAIN_PITCHES),

@@ -143,6 +143,7 @@ def main():
                     help="minutes of audio-tower CTC pretraining before the fine-tune (pretrain_audio.py; in --budget-min)")
     ap.add_argument("--pretrain-batch", type=int, default=32)
     ap.add_argument("--pretrain-lr", type=float, default=2e-3)
+    ap.add_argument("--warp", action="store_true", help="mel-axis warping of the pretraining clips (pretrain_audio.freq_warp)")
     ap.add_argument("--ctc", type=float, default=0.0, help="weight of the CTC loss during the fine-tune (0: off)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
@@ -199,7 +200,7 @@ def main():
         pre_log = pretrain_audio.pretrain_audio(
             model, ctc_head, [it["features"] for it in train], [r["phrasing"] for r in train_rows],
             args.pretrain_min, batch=args.pretrain_batch, lr=args.pretrain_lr, seed=args.seed, log=plog,
-            val=(val_clips[0][:60], val_clips[1][:60]), every=200)
+            val=(val_clips[0][:60], val_clips[1][:60]), every=200, warp=args.warp)
         t_pre = time.time() - t0
         print(f"audio pretraining {t_pre:.0f} s, validation phoneme error rate, words exactly spotted: "
               f"{pretrain_audio.per(model, ctc_head, *val_clips, words_too=True)}", flush=True)

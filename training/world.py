@@ -115,6 +115,48 @@ TEST_PHRASINGS = {
 }
 PHRASINGS = {m: TRAIN_PHRASINGS[m] + TEST_PHRASINGS[m] for m in TRAIN_PHRASINGS}
 
+# Compound and padded phrasings (train/val only, drawn by train_phrasing): people say two phrasings of one
+# command in a row ("Slow down, brake gently.") or wrap one in fillers ("Okay, turn left now."). Without
+# them the decoder learned 17 fixed sentences per command and misread new combinations of known words.
+# The fillers carry no command word ("right" and "quick" would), and a drawn sentence that reads as a test
+# phrasing or one of make_fixtures.UNSEEN is drawn again.
+FILLER_PREFIXES = ["Okay, ", "Alright, ", "Hey, ", "Now, ", "So, ", "Well, ", "Listen, "]
+FILLER_SUFFIXES = [", please", " now", ", now", " right now", " for me", ", okay", ", thanks", " then"]
+JOINERS = [", ", " and ", ", then ", ". "]
+HELD_OUT_SENTENCES = ["Take the next left, now!", "Right turn here, please.", "Whoa, stop the car!",
+                      "Could you move over to the left lane?", "Let's go a bit quicker."]
+
+
+def _normalized(text):
+    return " ".join("".join(c if c.isalpha() or c == "'" else " " for c in text.lower()).split())
+
+
+_HELD_OUT = {_normalized(t) for ts in TEST_PHRASINGS.values() for t in ts} | {_normalized(t) for t in HELD_OUT_SENTENCES}
+
+
+def train_phrasing(rng, maneuver):
+    """A training sentence for `maneuver`: one of its TRAIN_PHRASINGS (40 %), two of them joined (35 %),
+    or one with a filler before and/or after it (25 %)."""
+    cores = TRAIN_PHRASINGS[maneuver]
+    while True:
+        u = rng.random()
+        if u < 0.40:
+            text = rng.choice(cores)
+        elif u < 0.75:
+            a, b = rng.sample(cores, 2)
+            text = a.rstrip(".!?") + rng.choice(JOINERS) + (b if b.startswith("I ") else b[0].lower() + b[1:])
+            text = text.replace(". " + b[0].lower(), ". " + b[0].upper())
+        else:
+            core = rng.choice(cores)
+            pre = rng.choice(FILLER_PREFIXES) if rng.random() < 0.6 else ""
+            suf = rng.choice(FILLER_SUFFIXES) if (not pre or rng.random() < 0.4) else ""
+            body = core.rstrip(".!?")
+            if suf == ", please" and body.endswith("please"):
+                suf = " now"
+            text = pre + (body[0].lower() + body[1:] if pre else body) + suf + core[len(body):]
+        if _normalized(text) not in _HELD_OUT:
+            return text
+
 # espeak-ng voices (language + variant). The test voices, and the languages and variants they use
 # (en-029, en-us-nyc, en-gb-x-rp; +f4, +m5, +Annie), never appear in train/val; neither do the languages and
 # variants of make_fixtures.UNSEEN (en-gb-x-gbclan, en-gb-x-gbcwmd; +m6, +f5).
