@@ -54,7 +54,8 @@ fn weight_bytes(model: &TextModel, quant: Option<Quant>) -> f64 {
     let bits = match quant {
         None => 32.0,
         Some(Quant::Q8_0) => 9.0,
-        Some(Quant::Q4K) => 4.5,
+        // GGML's 4.5, plus the scales and mins unpacked to a byte each (`model::q4k`).
+        Some(Quant::Q4K) => 4.75,
     };
     weights * bits / 8.0
 }

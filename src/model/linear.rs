@@ -9,11 +9,11 @@
 
 use std::sync::Arc;
 
-use candle_core::quantized::k_quants::{BlockQ4K, GgmlType};
 use candle_core::quantized::{QMatMul, QTensor};
 use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::q4k::{self, Q4KRows, Q8KRows};
 use super::q8::{self, Q8Rows};
 use super::quant::Quant;
 
@@ -48,7 +48,7 @@ enum Weights {
 #[derive(Debug, Clone)]
 enum QuantWeight {
     /// On the CPU: the blocks row by row, multiplied here on rayon's threads with block dot
-    /// products (`model::q8` for q8_0, candle's for q4k). candle's own `QMatMul` runs on a second, spinning
+    /// products (`model::q8` for q8_0, `model::q4k` for q4k). candle's own `QMatMul` runs on a second, spinning
     /// thread pool that collapses when rayon's workers share the cores (EchoVLA-mini on this
     /// 2-core machine: 24 tokens/s through it, benches/RESULTS.md).
     Cpu {
@@ -64,20 +64,8 @@ enum QuantWeight {
 enum CpuBlocks {
     /// Our own q8_0 layout and kernels (`model::q8`: AVX-512BW).
     Q8_0(Q8Rows),
-    Q4K(Vec<BlockQ4K>),
-}
-
-impl CpuBlocks {
-    fn to_float(&self, len: usize) -> Vec<f32> {
-        match self {
-            CpuBlocks::Q8_0(rows) => rows.to_float(),
-            CpuBlocks::Q4K(b) => {
-                let mut out = vec![0f32; len];
-                BlockQ4K::to_float(b, &mut out);
-                out
-            }
-        }
-    }
+    /// Q4_K repacked for our kernels (`model::q4k`: AVX-512BW).
+    Q4K(Q4KRows),
 }
 
 impl Linear {
@@ -106,7 +94,7 @@ impl Linear {
         let quantized = if weight.device().is_cpu() {
             let blocks = match quant {
                 Quant::Q8_0 => CpuBlocks::Q8_0(quantize_weight_q8(weight)?),
-                Quant::Q4K => CpuBlocks::Q4K(quantize_weight(weight)?),
+                Quant::Q4K => CpuBlocks::Q4K(quantize_weight_q4k(weight)?),
             };
             QuantWeight::Cpu {
                 blocks: Arc::new(blocks),
@@ -260,13 +248,6 @@ fn by_outputs(rows: usize, n: usize, f: impl Fn(usize, usize) -> f32 + Sync) -> 
     out
 }
 
-/// `flat` (whole rows, each a multiple of the block) in GGML blocks.
-fn quantize_rows<T: GgmlType>(flat: &[f32]) -> Vec<T> {
-    let mut blocks = vec![T::zeros(); flat.len() / T::BLCK_SIZE];
-    T::from_float(flat, &mut blocks);
-    blocks
-}
-
 /// Calls `f` on the rows of a `[n, k]` weight in floats, a slab at a time: the float copy that a
 /// conversion reads is never more than ~32 MB (an LM head of 151k × 2048 is 1.2 GB).
 fn for_each_slab(weight: &Tensor, mut f: impl FnMut(&[f32])) -> Result<()> {
@@ -283,11 +264,11 @@ fn for_each_slab(weight: &Tensor, mut f: impl FnMut(&[f32])) -> Result<()> {
     Ok(())
 }
 
-/// A `[n, k]` weight in blocks of `T`.
-fn quantize_weight<T: GgmlType>(weight: &Tensor) -> Result<Vec<T>> {
-    let mut blocks = Vec::with_capacity(weight.elem_count() / T::BLCK_SIZE);
-    for_each_slab(weight, |rows| blocks.extend(quantize_rows::<T>(rows)))?;
-    Ok(blocks)
+/// A `[n, k]` weight in Q4_K, repacked for our kernels.
+fn quantize_weight_q4k(weight: &Tensor) -> Result<Q4KRows> {
+    let mut rows = Q4KRows::with_width(weight.dim(1)?);
+    for_each_slab(weight, |values| rows.push_rows(values))?;
+    Ok(rows)
 }
 
 /// A `[n, k]` weight in our q8 layout.
@@ -305,19 +286,12 @@ fn q8_matmul(x: &[f32], w: &Q8Rows, n: usize, k: usize) -> Vec<f32> {
     by_outputs(xq.rows(), n, |j, r| dot(w, j, &xq, r))
 }
 
-/// `x [rows, k] · Wᵀ` for `W` in blocks of `T`: the inputs quantized once to the blocks' dot
-/// partner (8-bit), then one block dot product per (output, input) pair.
-fn quant_matmul<T: GgmlType>(x: &[f32], w: &[T], n: usize, k: usize) -> Vec<f32> {
-    let rows = x.len() / k.max(1);
-    let (w_blocks, x_blocks) = (k / T::BLCK_SIZE, k / T::VecDotType::BLCK_SIZE);
-    let xq: Vec<T::VecDotType> = quantize_rows(x);
-    by_outputs(rows, n, |j, r| {
-        T::vec_dot(
-            k,
-            &w[j * w_blocks..(j + 1) * w_blocks],
-            &xq[r * x_blocks..(r + 1) * x_blocks],
-        )
-    })
+/// `x [rows, k] · Wᵀ` for `W` in Q4_K: the inputs quantized once to 8 bits (q8_K), one row dot
+/// product per (output, input) pair.
+fn q4k_matmul(x: &[f32], w: &Q4KRows, n: usize, k: usize) -> Vec<f32> {
+    let xq = Q8KRows::quantize(x, k);
+    let dot = q4k::row_dot();
+    by_outputs(xq.rows(), n, |j, r| dot(w, j, &xq, r))
 }
 
 impl QuantWeight {
@@ -330,19 +304,13 @@ impl QuantWeight {
         if dims.last() != Some(&k) {
             candle_core::bail!("quantized linear: input {dims:?} against weight [{n}, {k}]")
         }
-        let inputs = x.elem_count() / k.max(1);
-        // q8_0 multiplies in 8 bits at any row count (its AVX-512 dot products beat expanding
-        // the weight); q4k expands it for a prefill.
-        if inputs > GEMV_MAX_ROWS && !matches!(blocks, CpuBlocks::Q8_0(_)) {
-            // A prefill: the weight back in floats once for all rows, through candle's GEMM
-            // (O(n·k) to expand against O(rows·n·k) to multiply).
-            let w = Tensor::from_vec(blocks.to_float(n * k), (n, k), x.device())?;
-            return candle_nn::Linear::new(w, None).forward(x);
-        }
+        // Both formats multiply in 8 bits at any row count, a prefill too: their AVX-512 dot
+        // products beat expanding the weight for candle's GEMM (3B-shaped 64-token prefill, q4k:
+        // benches/RESULTS.md).
         let xs = x.flatten_all()?.to_vec1::<f32>()?;
         let out = match blocks {
             CpuBlocks::Q8_0(w) => q8_matmul(&xs, w, n, k),
-            CpuBlocks::Q4K(w) => quant_matmul(&xs, w, n, k),
+            CpuBlocks::Q4K(w) => q4k_matmul(&xs, w, n, k),
         };
         let mut out_dims = dims;
         if let Some(last) = out_dims.last_mut() {

@@ -6,6 +6,7 @@ pub mod audio_stream;
 pub mod fast_softmax;
 pub mod kv_cache;
 pub mod linear;
+pub mod q4k;
 pub mod q8;
 pub mod quant;
 pub mod rope;

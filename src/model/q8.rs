@@ -1,7 +1,7 @@
 //! `--quant q8_0` on the CPU: 8-bit weights in blocks of 32 with one f32 scale each (GGML's q8_0
 //! with an f32 scale), and dot products against activations quantized the same way. candle's q8_0
 //! kernel is AVX2 (32 weights per multiply); this one uses AVX-512BW where the CPU has it (64 per
-//! multiply; no VNNI needed), with a portable fallback.
+//! multiply; VNNI not used), with a portable fallback.
 
 /// Values per block.
 pub const BLOCK: usize = 32;

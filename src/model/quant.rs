@@ -2,7 +2,8 @@
 //! converted from the checkpoint's floats to GGML blocks as each layer is built (so the float copy
 //! of the whole decoder is never resident). On the CPU the activations are quantized to 8 bits
 //! once per product and each output is a block dot product on rayon's threads: q8_0 with this
-//! project's AVX-512BW kernel (`model::q8`), q4k with candle's (AVX2, chosen at run time); other
+//! project's AVX-512BW kernel (`model::q8`), q4k in GGML's numbers repacked for this
+//! project's AVX-512BW kernel (`model::q4k`; portable fallbacks for both); other
 //! devices use candle's quantized matmul.
 //!
 //! The towers, the embedding and the norms stay in floats: they are a small share of the bytes
@@ -18,7 +19,8 @@ use candle_core::quantized::GgmlDType;
 pub enum Quant {
     /// 8-bit weights, one scale per 32 (f32 here, f16 in GGML: 9 / 8.5 bits per weight).
     Q8_0,
-    /// 4-bit k-quants, super-blocks of 256 with 6-bit scales (4.5 bits per weight).
+    /// 4-bit k-quants, super-blocks of 256 with 6-bit scales (4.5 bits per weight in GGML; 4.75
+    /// on the CPU here, the scales and mins unpacked to a byte each).
     Q4K,
 }
 
