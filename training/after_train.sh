@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # After train.py: the prompt check, the test split through the server, the fixtures and examples.
-#   bash training/after_train.sh [RUN_DIR]   (default training/runs/main; the data in $DATA, default /work/mini-data2;
+#   bash training/after_train.sh [RUN_DIR]   (default training/runs/main; the data in $DATA, default /work/mini-data3;
 #   the model in $MODEL, default models/echovla-mini; FIXTURES=0 skips step 5, the fixtures and examples)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${1:-training/runs/main}
-DATA=${DATA:-/work/mini-data2}
+DATA=${DATA:-/work/mini-data3}
 MODEL=${MODEL:-models/echovla-mini}
 PY=${PY:-/work/pyenv/bin/python}
 PORT=${PORT:-8093}
