@@ -32,7 +32,7 @@ fn walk(grammar: &CompiledGrammar, ids: &[u32], vocab: usize) {
 
 fn bench(c: &mut Criterion) {
     let demo = Pipeline::demo(&Device::Cpu).expect("demo model");
-    let ids = demo.tokenizer.encode(PLAN).expect("encode");
+    let ids = demo.tokenizer().encode(PLAN).expect("encode");
     let grammar = demo.cot_grammar().expect("grammar");
     let vocab = demo.thinker.text.config().vocab_size;
     let per_token = ids.len() as u32;
@@ -43,7 +43,7 @@ fn bench(c: &mut Criterion) {
 
     // One decoder step of the demo model (what the mask cost is added to).
     let prompt: Vec<u32> = demo
-        .tokenizer
+        .tokenizer()
         .encode("<|im_start|>user\nturn left<|im_end|>\n")
         .expect("encode");
     c.bench_function("decode/demo-model/prefill 14 tokens + one step", |b| {

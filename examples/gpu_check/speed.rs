@@ -274,9 +274,13 @@ fn batched_decode(p: &Pipeline, batch: usize, steps: usize) -> Result<(f64, usiz
         constrain_cot: Some(false),
         ..Default::default()
     };
+    let request = p
+        .preprocessor
+        .prepare_chat(&conversation, options, None)
+        .map_err(err)?;
     let mut seqs = Vec::with_capacity(batch);
     for _ in 0..batch {
-        let mut s = p.start_chat(&conversation, &options).map_err(err)?;
+        let mut s = p.start_sequence(&request).map_err(err)?;
         while !p.prefill_step(&mut s).map_err(err)? {}
         seqs.push(s);
     }

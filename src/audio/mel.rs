@@ -110,6 +110,7 @@ impl<'a> PaddedSignal<'a> {
 }
 
 /// The front end: window, FFT plan and mel filter bank for one config.
+#[derive(Clone)]
 pub struct LogMelSpectrogram {
     cfg: FeatureExtractorConfig,
     window: Vec<f64>,

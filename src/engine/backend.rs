@@ -6,8 +6,10 @@ use std::ops::ControlFlow;
 
 use super::task::{Completion, Task};
 use crate::generate::FinishReason;
+use std::sync::Arc;
+
 use crate::pipeline::session::{SessionJob, StepReport};
-use crate::pipeline::{PipelineError, RequestLimits};
+use crate::pipeline::{PipelineError, Preprocessor, RequestLimits};
 
 pub trait Backend: Send + 'static {
     /// The model id clients see (`/v1/models`, the `model` field of responses).
@@ -26,6 +28,13 @@ pub trait Backend: Send + 'static {
     /// Takes the server's limits (what the pipeline accepts), once, after loading.
     fn apply_limits(&mut self, limits: &RequestLimits) {
         let _ = limits;
+    }
+
+    /// What prepares this backend's prompts, published to the server once loaded (after
+    /// [`Backend::apply_limits`]): the server then submits chat and plan requests as
+    /// [`Task::Prepared`]. `None`: it takes them as validated.
+    fn preprocessor(&self) -> Option<Arc<Preprocessor>> {
+        None
     }
 
     /// Runs one task. `on_text` receives text deltas as they are decoded, and an empty delta
@@ -64,7 +73,7 @@ pub struct StepToken {
 
 /// The sequences a batching backend holds for the scheduler, by id.
 pub trait Batcher {
-    /// Prepares a chat or plan task as a sequence (media, encoders, prompt; no decoder work yet).
+    /// Starts a prepared task as a sequence (its media through the encoders; no decoder work yet).
     fn start(&mut self, id: SequenceId, task: &Task) -> Result<(), PipelineError>;
 
     /// KV-cache bytes the sequence may come to hold (its prompt and all its new tokens).

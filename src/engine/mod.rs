@@ -1,7 +1,9 @@
 //! The inference engine: one model on a dedicated worker thread, fed through a bounded admission
 //! queue, streaming tokens back over channels.
 //!
-//! Front ends (HTTP, WebSocket) call [`Engine::submit`] and read [`Event`]s from the returned
+//! Front ends (HTTP, WebSocket) prepare chat and plan requests off the async threads with the
+//! backend's [`Engine::preprocessor`] (media, template, tokens: host work the worker never does),
+//! then call [`Engine::submit`] and read [`Event`]s from the returned
 //! [`JobHandle`]; dropping the handle, or cancelling its token, stops the work at the next token and
 //! frees its KV cache. Deadlines are checked at dequeue and between tokens. Batching can be added
 //! behind `submit` (the worker would take several jobs from `pop_batch` at once) without changing
@@ -31,9 +33,12 @@ pub use metrics::{EngineMetrics, MetricsRegistry};
 pub use pipeline_backend::PipelineBackend;
 pub use task::{Completion, Event, JobHandle, Submission, Task};
 
-use crate::pipeline::RequestLimits;
+use crate::pipeline::{Preprocessor, RequestLimits};
 use queue::{AdmissionQueue, PushError};
 use task::Job;
+
+/// The name of the model's worker thread (in logs, profilers and the preprocessor's record).
+pub const WORKER_THREAD_NAME: &str = "echovla-model";
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct EngineConfig {
@@ -74,6 +79,8 @@ pub(crate) struct Shared {
     queue: AdmissionQueue<Job>,
     state: RwLock<EngineState>,
     model: RwLock<Option<String>>,
+    /// The loaded backend's, for the server's validation stage.
+    preprocessor: RwLock<Option<Arc<Preprocessor>>>,
     /// Cancel tokens of the jobs on the worker (several when batching).
     running: Mutex<Vec<CancelToken>>,
     metrics: EngineMetrics,
@@ -92,6 +99,10 @@ impl Shared {
 
     fn set_model(&self, name: String) {
         *self.model.write().unwrap_or_else(|p| p.into_inner()) = Some(name);
+    }
+
+    fn set_preprocessor(&self, preprocessor: Option<Arc<Preprocessor>>) {
+        *self.preprocessor.write().unwrap_or_else(|p| p.into_inner()) = preprocessor;
     }
 
     fn add_running(&self, token: &CancelToken) {
@@ -135,6 +146,7 @@ impl Engine {
             queue: AdmissionQueue::new(config.queue_capacity.max(1), metrics.queue_depth.clone()),
             state: RwLock::new(EngineState::Loading),
             model: RwLock::new(None),
+            preprocessor: RwLock::new(None),
             running: Mutex::new(Vec::new()),
             metrics,
             service_ms_avg: AtomicU64::new(0),
@@ -142,7 +154,7 @@ impl Engine {
         let worker_shared = shared.clone();
         let worker_config = config.clone();
         let worker = std::thread::Builder::new()
-            .name("echovla-model".into())
+            .name(WORKER_THREAD_NAME.into())
             .spawn(move || worker::run(worker_shared, load, worker_config));
         let worker = match worker {
             Ok(handle) => Some(handle),
@@ -180,14 +192,32 @@ impl Engine {
         self.shared.queue.capacity()
     }
 
+    /// Whether work is admitted now; the refusal `submit` would give otherwise.
+    fn admitting(&self) -> Result<(), EngineError> {
+        match self.state() {
+            EngineState::Ready => Ok(()),
+            EngineState::Loading => Err(EngineError::Loading),
+            EngineState::Failed(message) => Err(EngineError::LoadFailed(message)),
+            EngineState::Draining => Err(EngineError::ShuttingDown),
+        }
+    }
+
+    /// What prepares the loaded backend's prompts, for the validation stage (see
+    /// [`Task::Prepared`]): `Ok(None)` for a backend without one, which takes requests as validated;
+    /// while no work is admitted (loading, draining), the refusal `submit` would give.
+    pub fn preprocessor(&self) -> Result<Option<Arc<Preprocessor>>, EngineError> {
+        self.admitting()?;
+        Ok(self
+            .shared
+            .preprocessor
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone())
+    }
+
     /// Admits a task or refuses it at once (loading, draining, queue full).
     pub fn submit(&self, submission: Submission) -> Result<JobHandle, EngineError> {
-        match self.state() {
-            EngineState::Ready => {}
-            EngineState::Loading => return Err(EngineError::Loading),
-            EngineState::Failed(message) => return Err(EngineError::LoadFailed(message)),
-            EngineState::Draining => return Err(EngineError::ShuttingDown),
-        }
+        self.admitting()?;
         let (tx, rx) = mpsc::unbounded_channel();
         let cancel = CancelToken::new();
         let deadline = submission.deadline;

@@ -1,37 +1,50 @@
-//! The real backend: a loaded [`Pipeline`]. Plan tasks go through [`Pipeline::plan`] (driving
-//! prompts, acoustic arousal); chat tasks through [`Pipeline::run`], their text parsed as a plan with
-//! the same frame and spacing.
-
-use std::ops::ControlFlow;
+//! The real backend: a loaded [`Pipeline`]. Chat and plan requests arrive prepared
+//! ([`Task::Prepared`]: the server's validation stage ran the pipeline's shared [`Preprocessor`]), so
+//! the worker only runs the encoders and the decoder on them; a request that arrives unprepared is
+//! the server's fault. Their text is parsed as a plan with the pipeline's frame and spacing.
 
 use std::collections::HashMap;
+use std::ops::ControlFlow;
+use std::sync::Arc;
 
 use super::backend::{Backend, Batcher, SequenceId, StepToken};
 use super::task::{Completion, Task};
 use crate::generate::FinishReason;
 use crate::pipeline::session::{SessionJob, StepReport};
-use crate::pipeline::{Pipeline, PipelineError, RequestLimits, Sequence, WAYPOINT_SPACING_S};
-use crate::plan::ego::EgoState;
-use crate::plan::PlanParser;
+use crate::pipeline::{Pipeline, PipelineError, Preprocessor, RequestLimits, Sequence};
 
 pub struct PipelineBackend {
     pipeline: Pipeline,
-    parser: PlanParser,
     sequences: HashMap<SequenceId, Sequence>,
-    /// The ego state of each chat sequence (a plan request's travels in its sequence).
-    chat_ego: HashMap<SequenceId, Option<EgoState>>,
 }
 
 impl PipelineBackend {
     pub fn new(pipeline: Pipeline) -> Result<Self, PipelineError> {
-        let parser = PlanParser::new(pipeline.plan_frame, WAYPOINT_SPACING_S)?;
+        // A frame or spacing the parser refuses is a startup error, not every request's.
+        crate::plan::PlanParser::new(pipeline.plan_frame, crate::pipeline::WAYPOINT_SPACING_S)?;
         Ok(Self {
             pipeline,
-            parser,
             sequences: HashMap::new(),
-            chat_ego: HashMap::new(),
         })
     }
+}
+
+/// The error of a chat or plan task that skipped the validation stage's preprocessing.
+fn unprepared(task: &Task) -> PipelineError {
+    let what = match task {
+        Task::Chat { .. } => "a chat request",
+        Task::Plan(_) => "a plan request",
+        Task::Session(job) => {
+            return PipelineError::ServerFault(format!(
+                "session step {} sent as a request",
+                job.step.name()
+            ))
+        }
+        Task::Prepared(_) => "a prepared request",
+    };
+    PipelineError::ServerFault(format!(
+        "{what} reached the model unprepared (preprocessing belongs to the validation stage)"
+    ))
 }
 
 impl Backend for PipelineBackend {
@@ -51,7 +64,11 @@ impl Backend for PipelineBackend {
     }
 
     fn apply_limits(&mut self, limits: &RequestLimits) {
-        self.pipeline.limits = limits.clone();
+        self.pipeline.set_limits(limits.clone());
+    }
+
+    fn preprocessor(&self) -> Option<Arc<Preprocessor>> {
+        Some(self.pipeline.preprocessor.clone())
     }
 
     fn run(
@@ -59,30 +76,14 @@ impl Backend for PipelineBackend {
         task: &Task,
         on_text: &mut dyn FnMut(&str) -> ControlFlow<()>,
     ) -> Result<Completion, PipelineError> {
-        match task {
-            Task::Plan(req) => {
-                let out = self.pipeline.plan(req, on_text)?;
-                Ok(Completion {
-                    generation: out.generation,
-                    plan: out.plan,
-                })
-            }
-            Task::Chat {
-                conversation,
-                options,
-                ego,
-            } => {
-                let generation = self.pipeline.run(conversation, options, None, on_text)?;
-                let mut plan = self.parser.parse(&generation.text);
-                plan.ego = ego.clone();
-                self.pipeline.check_plan(&mut plan, ego.as_ref())?;
-                Ok(Completion { generation, plan })
-            }
-            Task::Session(job) => Err(PipelineError::ServerFault(format!(
-                "session step {} sent as a request",
-                job.step.name()
-            ))),
-        }
+        let Task::Prepared(req) = task else {
+            return Err(unprepared(task));
+        };
+        let out = self.pipeline.complete(req, None, on_text)?;
+        Ok(Completion {
+            generation: out.generation,
+            plan: out.plan,
+        })
     }
 
     fn session(
@@ -96,24 +97,10 @@ impl Backend for PipelineBackend {
 
 impl Batcher for PipelineBackend {
     fn start(&mut self, id: SequenceId, task: &Task) -> Result<(), PipelineError> {
-        let sequence = match task {
-            Task::Plan(req) => self.pipeline.start_plan(req)?,
-            Task::Chat {
-                conversation,
-                options,
-                ego,
-            } => {
-                let sequence = self.pipeline.start_chat(conversation, options)?;
-                self.chat_ego.insert(id, ego.clone());
-                sequence
-            }
-            Task::Session(job) => {
-                return Err(PipelineError::InvalidRequest(format!(
-                    "session step {} sent as a sequence",
-                    job.step.name()
-                )))
-            }
+        let Task::Prepared(req) = task else {
+            return Err(unprepared(task));
         };
+        let sequence = self.pipeline.start_sequence(req)?;
         self.sequences.insert(id, sequence);
         Ok(())
     }
@@ -181,21 +168,11 @@ impl Batcher for PipelineBackend {
             .sequences
             .remove(&id)
             .ok_or_else(|| PipelineError::InvalidRequest(format!("no sequence {id}")))?;
-        let ego = self.chat_ego.remove(&id).flatten();
         let out = self.pipeline.finish_sequence(seq, reason)?;
-        let plan = match out.plan {
-            Some(plan) => plan,
-            None => {
-                let mut plan = self.parser.parse(&out.generation.text);
-                plan.ego = ego.clone();
-                self.pipeline.check_plan(&mut plan, ego.as_ref())?;
-                plan
-            }
-        };
         Ok((
             Completion {
                 generation: out.generation,
-                plan,
+                plan: out.plan,
             },
             out.tail,
         ))
@@ -203,6 +180,5 @@ impl Batcher for PipelineBackend {
 
     fn discard(&mut self, id: SequenceId) {
         self.sequences.remove(&id);
-        self.chat_ego.remove(&id);
     }
 }

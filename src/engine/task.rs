@@ -9,13 +9,18 @@ use super::cancel::{CancelReason, CancelToken};
 use super::error::EngineError;
 use crate::pipeline::request::{Conversation, PlanRequest, RequestOptions};
 use crate::pipeline::session::{SessionJob, StepReport};
-use crate::pipeline::GenerateOutput;
+use crate::pipeline::{GenerateOutput, PreparedRequest};
 use crate::plan::ego::EgoState;
 use crate::plan::Plan;
 
-/// One unit of model work.
+/// One unit of model work. A backend with a [`Preprocessor`](crate::pipeline::Preprocessor)
+/// receives chat and plan requests as [`Task::Prepared`], their host work done in the server's
+/// validation stage; `Chat` and `Plan` are those requests as validated, for backends without one.
 #[derive(Debug, Clone)]
 pub enum Task {
+    /// A chat or driving request whose prompt is prepared (media preprocessed, tokenized, positions
+    /// computed): the worker only runs the model on it.
+    Prepared(Box<PreparedRequest>),
     /// A free-form conversation (OpenAI chat); the text is still parsed as a plan.
     Chat {
         conversation: Conversation,

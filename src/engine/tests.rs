@@ -347,3 +347,59 @@ async fn loading_and_failed_loads_refuse_work() {
         Err(EngineError::LoadFailed(_))
     ));
 }
+
+#[tokio::test]
+async fn the_pipeline_backend_takes_prepared_requests_only() {
+    let registry = MetricsRegistry::new(Arc::new(PrometheusBuilder::new().build_recorder()));
+    let engine = Engine::start(&EngineConfig::default(), &registry, || {
+        let pipeline = crate::pipeline::Pipeline::demo(&candle_core::Device::Cpu)
+            .map_err(|e| e.to_string())?;
+        PipelineBackend::new(pipeline).map_err(|e| e.to_string())
+    });
+    let until = Instant::now() + Duration::from_secs(30);
+    while engine.state() == EngineState::Loading && Instant::now() < until {
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    let pre = engine
+        .preprocessor()
+        .expect("ready")
+        .expect("the pipeline backend publishes its preprocessor");
+    // A request that skipped the validation stage would make the worker preprocess: refused.
+    match engine
+        .submit(chat("turn left"))
+        .expect("admitted")
+        .finish()
+        .await
+    {
+        Err(EngineError::Backend(e)) => {
+            assert!(matches!(*e, PipelineError::ServerFault(_)), "{e}")
+        }
+        other => panic!("expected a server fault, got {other:?}"),
+    }
+    let options = crate::pipeline::request::RequestOptions {
+        generate: crate::pipeline::GenerateOptions {
+            max_new_tokens: 2,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let prepared = pre
+        .prepare_chat(&vec![Message::text("user", "turn left")], options, None)
+        .expect("a valid chat");
+    let prompt_tokens = prepared.prompt_tokens();
+    let done = engine
+        .submit(Submission {
+            id: "prepared".into(),
+            task: Task::Prepared(Box::new(prepared)),
+            deadline: None,
+        })
+        .expect("admitted")
+        .finish()
+        .await
+        .expect("served");
+    assert_eq!(done.generation.usage.prompt_tokens, prompt_tokens);
+    assert_eq!(done.generation.usage.completion_tokens, 2);
+    let threads = pre.threads();
+    assert!(!threads.contains_key(WORKER_THREAD_NAME), "{threads:?}");
+    assert_eq!(threads.values().sum::<u64>(), 1, "{threads:?}");
+}

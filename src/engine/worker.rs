@@ -17,7 +17,7 @@ use super::EngineConfig;
 use super::{EngineState, Shared};
 use crate::generate::FinishReason;
 use crate::pipeline::session::StepReport;
-use crate::pipeline::GenerateOutput;
+use crate::pipeline::{GenerateOutput, Preprocessor};
 
 /// Loads the model, then serves jobs until the queue is closed and drained.
 pub(crate) fn run<B: Backend>(
@@ -35,7 +35,7 @@ pub(crate) fn run<B: Backend>(
     if let Some(limits) = &config.request_limits {
         backend.apply_limits(limits);
     }
-    shared.loaded(backend.model_name());
+    shared.loaded(backend.model_name(), backend.preprocessor());
     if backend.batcher().is_some() {
         super::scheduler::run(&shared, &mut backend, &config);
     } else {
@@ -204,9 +204,11 @@ impl Shared {
         self.queue.close();
     }
 
-    fn loaded(&self, model: String) {
+    fn loaded(&self, model: String, preprocessor: Option<Arc<Preprocessor>>) {
         tracing::info!(%model, "model loaded; serving");
         self.set_model(model);
+        // Before `Ready`: a request admitted from now on finds the preprocessor.
+        self.set_preprocessor(preprocessor);
         self.set_state(EngineState::Ready);
     }
 }

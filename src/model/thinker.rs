@@ -72,23 +72,6 @@ impl Thinker {
         })
     }
 
-    /// The ids and settings of `get_rope_index`.
-    pub fn rope_tokens(&self, vision_start_token_id: u32) -> RopeTokens {
-        RopeTokens {
-            image_token_id: self.config.image_token_index,
-            video_token_id: self.config.video_token_index,
-            audio_token_id: self.config.audio_token_index,
-            vision_start_token_id: self
-                .config
-                .vision_start_token_id
-                .unwrap_or(vision_start_token_id),
-            audio_start_token_id: self.config.audio_start_token_id,
-            spatial_merge_size: self.config.vision_config.spatial_merge_size,
-            position_id_per_seconds: self.config.position_id_per_seconds as i64,
-            seconds_per_chunk: self.config.seconds_per_chunk as i64,
-        }
-    }
-
     pub fn config(&self) -> &ThinkerConfig {
         &self.config
     }
@@ -201,5 +184,22 @@ impl ThinkerDecoder<'_> {
             .flatten_all()?
             .argmax(0)?
             .to_scalar::<u32>()
+    }
+}
+
+/// The ids and settings of `get_rope_index` in `config`; `vision_start_token_id` where the config
+/// names none (the tokenizer's `<|vision_bos|>`).
+pub fn rope_tokens(config: &ThinkerConfig, vision_start_token_id: u32) -> RopeTokens {
+    RopeTokens {
+        image_token_id: config.image_token_index,
+        video_token_id: config.video_token_index,
+        audio_token_id: config.audio_token_index,
+        vision_start_token_id: config
+            .vision_start_token_id
+            .unwrap_or(vision_start_token_id),
+        audio_start_token_id: config.audio_start_token_id,
+        spatial_merge_size: config.vision_config.spatial_merge_size,
+        position_id_per_seconds: config.position_id_per_seconds as i64,
+        seconds_per_chunk: config.seconds_per_chunk as i64,
     }
 }

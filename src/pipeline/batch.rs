@@ -1,35 +1,23 @@
-//! Continuous batching on the pipeline's side: a request becomes a [`Sequence`] — its prompt prepared
-//! (media, encoders, placeholders, TMRoPE) and its own KV cache — that the engine prefills a chunk at
-//! a time and then decodes one token per step together with every other running sequence, in one
-//! batched decoder forward ([`Pipeline::decode_step`]).
+//! Continuous batching on the pipeline's side: a prepared request ([`PreparedRequest`]: media,
+//! placeholders, TMRoPE already done off this thread) becomes a [`Sequence`] — its prompt through the
+//! encoders and its own KV cache — that the engine prefills a chunk at a time and then decodes one
+//! token per step together with every other running sequence, in one batched decoder forward
+//! ([`Pipeline::decode_step`]).
 
 use std::time::Instant;
 
 use candle_core::Tensor;
 
 use super::decoding::DecodeState;
-use super::multimodal::PreparedPrompt;
+use super::multimodal::EmbeddedPrompt;
 use super::plan::PlanOutput;
 use super::prefix_cache::PrefixKey;
-use super::request::{Conversation, PlanInputs, PlanRequest, RequestOptions};
-use super::{media, GenerateOutput, Pipeline, PipelineError, Timings};
-use crate::audio::wav::AudioClip;
+use super::request::RequestOptions;
+use super::{Finish, GenerateOutput, Pipeline, PipelineError, PreparedRequest, Timings};
 use crate::generate::FinishReason;
 use crate::model::kv_cache::KvCache;
 use crate::model::text::Positions3;
 use crate::model::thinker::PREFILL_CHUNK_TOKENS;
-
-/// What a finished sequence is turned into.
-enum Finish {
-    /// A chat generation: the text only (the engine parses it as a plan).
-    Chat,
-    /// A driving request: the plan, with the command's acoustic arousal and the inputs (ego state,
-    /// timestamps) it was made from.
-    Plan {
-        audio: Option<(AudioClip, String)>,
-        inputs: PlanInputs,
-    },
-}
 
 /// One request being served by batched decoding.
 pub struct Sequence {
@@ -61,10 +49,10 @@ pub struct SequenceStep {
     pub finish: Option<FinishReason>,
 }
 
-/// A finished sequence: its generation, and its plan when it was a driving request.
+/// A finished sequence: its generation and the plan made of it.
 pub struct SequenceOutput {
     pub generation: GenerateOutput,
-    pub plan: Option<crate::plan::Plan>,
+    pub plan: crate::plan::Plan,
     /// Text the streamer still held at the end (already part of `generation.text`).
     pub tail: String,
 }
@@ -86,33 +74,16 @@ impl Sequence {
 }
 
 impl Pipeline {
-    /// A chat conversation as a sequence (no decoder work yet).
-    pub fn start_chat(
-        &self,
-        conversation: &Conversation,
-        options: &RequestOptions,
-    ) -> Result<Sequence, PipelineError> {
-        let prompt = self.prepare_prompt(conversation, options, None)?;
-        self.sequence(prompt, options, Finish::Chat)
-    }
-
-    /// A driving request as a sequence (no decoder work yet).
-    pub fn start_plan(&self, req: &PlanRequest) -> Result<Sequence, PipelineError> {
-        let audio = req
-            .audio
-            .as_ref()
-            .map(|a| media::decode_audio(a, &self.limits.audio).map(|clip| (a, clip)))
-            .transpose()?;
-        let conversation = self.plan_conversation(req, audio.as_ref().map(|(_, c)| c.clone()))?;
-        let prompt = self.prepare_prompt(&conversation, &req.options, None)?;
-        let audio = audio.map(|(input, clip)| (clip, super::plan::origin(input)));
-        let inputs = req.inputs.clone();
-        self.sequence(prompt, &req.options, Finish::Plan { audio, inputs })
+    /// A prepared request as a sequence: its media through the encoders, fused (no decoder work
+    /// yet).
+    pub fn start_sequence(&self, req: &PreparedRequest) -> Result<Sequence, PipelineError> {
+        let prompt = self.embed_prompt(&req.prompt, None)?;
+        self.sequence(prompt, &req.options, req.finish.clone())
     }
 
     fn sequence(
         &self,
-        prompt: PreparedPrompt,
+        prompt: EmbeddedPrompt,
         options: &RequestOptions,
         finish: Finish,
     ) -> Result<Sequence, PipelineError> {
@@ -239,25 +210,12 @@ impl Pipeline {
         let (generation, tail) =
             seq.decode
                 .finish(self, prompt_tokens, finish_reason, seq.start, seq.timings)?;
-        match seq.finish {
-            Finish::Chat => Ok(SequenceOutput {
-                generation,
-                plan: None,
-                tail,
-            }),
-            Finish::Plan { audio, inputs } => {
-                let PlanOutput { generation, plan } = self.finish_plan(
-                    generation,
-                    audio.as_ref().map(|(clip, origin)| (clip, origin.as_str())),
-                    &inputs,
-                )?;
-                Ok(SequenceOutput {
-                    generation,
-                    plan: Some(plan),
-                    tail,
-                })
-            }
-        }
+        let PlanOutput { generation, plan } = self.finish_request(generation, &seq.finish)?;
+        Ok(SequenceOutput {
+            generation,
+            plan,
+            tail,
+        })
     }
 }
 

@@ -107,7 +107,7 @@ impl DecodeState {
         let delta = if p.eos_token_ids.contains(&token) {
             String::new()
         } else {
-            self.streamer.push(&p.tokenizer, token)?
+            self.streamer.push(p.tokenizer(), token)?
         };
         self.text.push_str(&delta);
         Ok(Advanced {
@@ -130,7 +130,7 @@ impl DecodeState {
         start: Instant,
         mut timings: Timings,
     ) -> Result<(GenerateOutput, String), PipelineError> {
-        let tail = self.streamer.flush(&p.tokenizer)?;
+        let tail = self.streamer.flush(p.tokenizer())?;
         self.text.push_str(&tail);
         let ids = self.generation.into_ids();
         let n = ids.len();

@@ -5,8 +5,8 @@
 use candle_core::{DType, Device};
 use serde_json::json;
 
-use super::media::{Processors, RequestLimits};
-use super::{Pipeline, PipelineError};
+use super::media::Processors;
+use super::{Pipeline, PipelineError, Preprocessor};
 use crate::audio::mel::{FeatureExtractorConfig, LogMelSpectrogram};
 use crate::config::ModelConfig;
 use crate::model::thinker::Thinker;
@@ -189,14 +189,14 @@ impl Pipeline {
     ) -> Result<Self, PipelineError> {
         let (dtype, device) = (vb.dtype(), vb.device().clone());
         let thinker = Thinker::new(&config.thinker, vb)?;
+        let eos_token_ids = vec![tokenizer.special.im_end];
+        let preprocessor = Preprocessor::new(tokenizer, processors, &config.thinker);
         Ok(Self {
             name: name.to_string(),
             dir: None,
-            eos_token_ids: vec![tokenizer.special.im_end],
+            eos_token_ids,
             thinker,
-            tokenizer,
-            processors,
-            limits: RequestLimits::default(),
+            preprocessor: std::sync::Arc::new(preprocessor),
             device,
             dtype,
             plan_frame: Default::default(),
@@ -222,7 +222,7 @@ mod tests {
         use crate::generate::Decoder;
         let p = Pipeline::demo(&Device::Cpu).unwrap();
         let ids = p
-            .tokenizer
+            .tokenizer()
             .encode("<|im_start|>user\nturn left<|im_end|>")
             .unwrap();
         let embeds = p.thinker.text.embed(&ids).unwrap();
@@ -249,11 +249,11 @@ mod tests {
     fn demo_builds_and_is_deterministic() {
         let a = Pipeline::demo(&Device::Cpu).unwrap();
         let ids = a
-            .tokenizer
+            .tokenizer()
             .encode("<|im_start|>user\nturn left<|im_end|>")
             .unwrap();
         assert_eq!(ids[0], added_id("<|im_start|>"));
-        assert_eq!(a.tokenizer.decode(&ids).unwrap(), "user\nturn left");
+        assert_eq!(a.tokenizer().decode(&ids).unwrap(), "user\nturn left");
         let b = Pipeline::demo(&Device::Cpu).unwrap();
         let la = a
             .thinker

@@ -46,6 +46,7 @@ impl Default for RequestLimits {
 }
 
 /// The checkpoint's processors (feature extractor, image and video processors).
+#[derive(Clone)]
 pub struct Processors {
     pub mel: LogMelSpectrogram,
     pub image: ImageProcessor,
@@ -73,7 +74,7 @@ impl Processors {
 }
 
 /// The preprocessed media of one prompt.
-#[derive(Debug, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct PreparedMedia {
     /// All audios in order of appearance (a video's track at its video's place).
     pub audios: Vec<Features>,

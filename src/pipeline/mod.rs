@@ -1,5 +1,7 @@
-//! One request, start to finish, on a loaded model: prompt assembly → encoders → prefill → decode
-//! loop → text. The engine (server) and the CLI both drive a [`Pipeline`]; it knows nothing of HTTP.
+//! One request, start to finish, on a loaded model: prompt assembly ([`Preprocessor`], host work
+//! only) → encoders → prefill → decode loop → text. The engine (server) and the CLI both drive a
+//! [`Pipeline`]; it knows nothing of HTTP. The server prepares prompts in its validation stage with
+//! the pipeline's shared preprocessor, so the model's thread only runs the model.
 
 mod batch;
 pub mod builtin;
@@ -11,12 +13,15 @@ pub mod media;
 mod multimodal;
 mod plan;
 pub mod prefix_cache;
+mod prepared;
+mod preprocess;
 pub mod request;
 pub mod session;
 pub mod timings;
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -28,6 +33,8 @@ pub use demo::{DEMO_MODEL_NAME, DEMO_NOTICE};
 pub use error::PipelineError;
 pub use media::{Processors, RequestLimits};
 pub use plan::{PlanOutput, DRIVING_SYSTEM_PROMPT, DRIVING_USER_PROMPT, WAYPOINT_SPACING_S};
+pub use prepared::{Finish, PreparedPrompt, PreparedRequest};
+pub use preprocess::Preprocessor;
 pub use timings::Timings;
 
 use decoding::DecodeState;
@@ -40,7 +47,6 @@ use crate::model::text::Positions3;
 use crate::model::thinker::Prefill;
 use crate::model::thinker::Thinker;
 use crate::prompt::conversation::Message;
-use crate::prompt::template;
 use crate::prompt::tokenizer::Tokenizer;
 use crate::weights::{Checkpoint, LoadOptions};
 
@@ -49,10 +55,10 @@ pub struct Pipeline {
     pub name: String,
     pub dir: Option<PathBuf>,
     pub thinker: Thinker,
-    pub tokenizer: Tokenizer,
+    /// Tokenizer, template, processors and limits: the host work of a request, shared with the
+    /// server's validation stage.
+    pub preprocessor: Arc<Preprocessor>,
     pub eos_token_ids: Vec<u32>,
-    pub processors: Processors,
-    pub limits: RequestLimits,
     pub device: Device,
     pub dtype: DType,
     /// The coordinate frame the model writes its trajectories in.
@@ -139,14 +145,13 @@ impl Pipeline {
         let tokenizer = Tokenizer::from_model_dir(&ckpt.dir, Some(&ckpt.config.thinker))?;
         let eos_token_ids = eos_ids(&ckpt.dir, &ckpt.config.thinker, &tokenizer)?;
         let processors = Processors::from_model_dir(&ckpt.dir)?;
+        let preprocessor = Preprocessor::new(tokenizer, processors, &ckpt.config.thinker);
         Ok(Self {
             name: model_name(model),
             dir: Some(ckpt.dir.clone()),
             thinker,
-            tokenizer,
+            preprocessor: Arc::new(preprocessor),
             eos_token_ids,
-            processors,
-            limits: RequestLimits::default(),
             device: device.clone(),
             dtype: ckpt.dtype,
             plan_frame: Default::default(),
@@ -157,10 +162,18 @@ impl Pipeline {
         })
     }
 
+    pub fn tokenizer(&self) -> &Tokenizer {
+        &self.preprocessor.tokenizer
+    }
+
+    /// What a request may carry (the server hands its own limits over once, after loading).
+    pub fn set_limits(&mut self, limits: RequestLimits) {
+        Arc::make_mut(&mut self.preprocessor).limits = limits;
+    }
+
     /// Renders a text conversation (system message optional) through the chat template.
     pub fn text_prompt_ids(&self, messages: &[Message]) -> Result<Vec<u32>, PipelineError> {
-        let text = template::render(messages, &self.tokenizer.names, true);
-        Ok(self.tokenizer.encode(&text)?)
+        self.preprocessor.text_prompt_ids(messages)
     }
 
     /// Generates from a text-only prompt. `on_text` receives text deltas and may cancel.
@@ -178,7 +191,8 @@ impl Pipeline {
         }
         // Text-only prompts take get_rope_index's 1-D branch: positions 0..L, delta 0.
         let positions = Positions3::text(0, prompt_ids.len());
-        self.check_context(prompt_ids.len(), opts.max_new_tokens)?;
+        self.preprocessor
+            .check_context(prompt_ids.len(), opts.max_new_tokens)?;
         let embeds = self.thinker.text.embed(prompt_ids)?;
         let prefilled = match self.prefill_prompt(
             prompt_ids.to_vec(),
@@ -187,7 +201,7 @@ impl Pipeline {
             0,
             &prefix_cache::prefix_cuts(
                 prompt_ids,
-                &self.tokenizer.special,
+                &self.tokenizer().special,
                 &media::PreparedMedia::default(),
                 &prefix_cache::MediaDigests::default(),
             ),
@@ -331,35 +345,6 @@ impl Pipeline {
         Ok(output)
     }
 
-    /// The token budget, as TGI's validation: the prompt after templating and placeholder expansion
-    /// plus the tokens it may generate must fit the context. Checked before any encoder or decoder
-    /// runs, since the KV cache and the prefill grow with it.
-    pub fn check_context(
-        &self,
-        prompt_tokens: usize,
-        max_new_tokens: usize,
-    ) -> Result<(), PipelineError> {
-        let context_tokens = self.context_tokens();
-        if prompt_tokens.saturating_add(max_new_tokens) > context_tokens {
-            return Err(PipelineError::ContextTooLong {
-                prompt_tokens,
-                max_new_tokens,
-                context_tokens,
-            });
-        }
-        Ok(())
-    }
-
-    /// The context a request may fill: the configured limit, at most the model's
-    /// `max_position_embeddings`.
-    pub fn context_tokens(&self) -> usize {
-        let model = self.thinker.text.config().max_position_embeddings;
-        match self.limits.max_context_tokens {
-            Some(limit) => limit.min(model),
-            None => model,
-        }
-    }
-
     /// The canonical-CoT grammar over this tokenizer, compiled on first use.
     pub fn cot_grammar(&self) -> Result<&CompiledGrammar, PipelineError> {
         let compiled = self.grammar.get_or_init(|| {
@@ -367,8 +352,8 @@ impl Pipeline {
                 .eos_token_ids
                 .first()
                 .copied()
-                .unwrap_or(self.tokenizer.special.im_end);
-            CompiledGrammar::new(&canonical_cot_regex(6), &self.tokenizer, eos)
+                .unwrap_or(self.tokenizer().special.im_end);
+            CompiledGrammar::new(&canonical_cot_regex(6), self.tokenizer(), eos)
                 .map_err(|e| e.to_string())
         });
         // A grammar that does not compile over this tokenizer is the server's fault, not the request's.

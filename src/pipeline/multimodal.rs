@@ -1,20 +1,17 @@
-//! A multimodal conversation through the thinker: media → placeholders → encoders → embeddings
-//! scattered at their placeholders (`masked_scatter` in `Qwen2_5OmniThinkerModel.forward`) →
-//! TMRoPE positions → prefill → decode.
+//! A multimodal prompt through the thinker, once the [`Preprocessor`](super::Preprocessor) has
+//! prepared it (media, placeholders, TMRoPE positions): encoders → embeddings scattered at their
+//! placeholders (`masked_scatter` in `Qwen2_5OmniThinkerModel.forward`) → prefill → decode.
 
 use std::ops::ControlFlow;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 
-use super::media::{prepare, PreparedMedia};
-use super::prefix_cache::{combined, prefix_cuts, MediaDigests};
+use super::media::PreparedMedia;
+use super::prefix_cache::{combined, MediaDigests};
 use super::request::{Conversation, RequestOptions};
-use super::{GenerateOutput, Pipeline, PipelineError, Timings};
+use super::{GenerateOutput, Pipeline, PipelineError, PreparedPrompt, Timings};
 use crate::dump::Dump;
-use crate::model::rope::{rope_index, RopeInputs};
-use crate::prompt::placeholders::expand;
-use crate::prompt::template;
 
 /// Encoder outputs of one prompt, each in order of appearance.
 pub(crate) struct Embeddings {
@@ -25,7 +22,7 @@ pub(crate) struct Embeddings {
 
 /// A prompt ready for the decoder: ids (placeholders expanded), their fused embeddings and TMRoPE
 /// positions. What comes before the prefill, for one request or a batched sequence.
-pub(crate) struct PreparedPrompt {
+pub(crate) struct EmbeddedPrompt {
     pub ids: Vec<u32>,
     /// `[L, hidden]`.
     pub embeds: Tensor,
@@ -38,15 +35,28 @@ pub(crate) struct PreparedPrompt {
 }
 
 impl Pipeline {
-    /// Runs a conversation (any mix and order of text, image, audio and video parts).
+    /// Runs a conversation (any mix and order of text, image, audio and video parts), its prompt
+    /// prepared on this thread.
     pub fn run(
         &self,
         conversation: &Conversation,
         opts: &RequestOptions,
+        dump: Option<&mut Dump>,
+        on_text: impl FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<GenerateOutput, PipelineError> {
+        let prompt = self.preprocessor.prepare_prompt(conversation, opts)?;
+        self.generate(&prompt, opts, dump, on_text)
+    }
+
+    /// Generates from a prepared prompt: encoders → fused embeddings → prefill → decode.
+    pub fn generate(
+        &self,
+        prompt: &PreparedPrompt,
+        opts: &RequestOptions,
         mut dump: Option<&mut Dump>,
         mut on_text: impl FnMut(&str) -> ControlFlow<()>,
     ) -> Result<GenerateOutput, PipelineError> {
-        let PreparedPrompt {
+        let EmbeddedPrompt {
             ids,
             embeds,
             positions,
@@ -54,7 +64,7 @@ impl Pipeline {
             cuts,
             start,
             timings,
-        } = self.prepare_prompt(conversation, opts, dump.as_deref_mut())?;
+        } = self.embed_prompt(prompt, dump.as_deref_mut())?;
         let prefilled = match self.prefill_prompt(
             ids,
             &embeds.unsqueeze(0)?,
@@ -77,66 +87,25 @@ impl Pipeline {
         )
     }
 
-    /// Media → placeholders → token budget → encoders → fused embeddings → TMRoPE positions.
-    pub(crate) fn prepare_prompt(
+    /// A prepared prompt through the encoders, their rows fused at the placeholders.
+    pub(crate) fn embed_prompt(
         &self,
-        conversation: &Conversation,
-        opts: &RequestOptions,
+        prompt: &PreparedPrompt,
         mut dump: Option<&mut Dump>,
-    ) -> Result<PreparedPrompt, PipelineError> {
-        let start = Instant::now();
-        let mut timings = Timings::default();
-        let media = prepare(conversation, &self.processors, &self.limits, opts)?;
-        let rendered = template::render(conversation, &self.tokenizer.names, true);
-        let ids = self.tokenizer.encode(&rendered)?;
-        let cfg = self.thinker.config();
-        let ids = expand(
-            &ids,
-            &self.tokenizer.special,
-            &media.counts,
-            cfg.position_id_per_seconds,
-            cfg.seconds_per_chunk,
-        )?;
-        self.check_context(ids.len(), opts.generate.max_new_tokens)?;
-        timings.preprocess_ms = ms(start);
+    ) -> Result<EmbeddedPrompt, PipelineError> {
+        let mut timings = prompt.timings;
         if let Some(dump) = dump.as_deref_mut() {
-            record_media(dump, &media)?;
+            record_media(dump, &prompt.media)?;
         }
-        let digests = MediaDigests::of(&media);
-        let embeddings = self.encode(&media, &digests, &mut timings, dump)?;
-        let embeds = self.fuse(&ids, &embeddings)?;
-        let video_grids: Vec<[usize; 3]> =
-            media.videos.iter().map(|v| v.input.grid_thw[0]).collect();
-        let spg: Vec<f64> = media.videos.iter().map(|v| v.second_per_grid).collect();
-        let audio_frames: Vec<usize> = media.audios.iter().map(|a| a.n_frames).collect();
-        let image_grids = media
-            .images
-            .as_ref()
-            .map(|i| i.grid_thw.clone())
-            .unwrap_or_default();
-        let (positions, rope_delta) = rope_index(
-            &ids,
-            &self.thinker.rope_tokens(self.tokenizer.special.vision_bos),
-            &RopeInputs {
-                image_grid_thw: &image_grids,
-                video_grid_thw: &video_grids,
-                second_per_grids: &spg,
-                audio_feature_lengths: &audio_frames,
-                use_audio_in_video: media.use_audio_in_video,
-            },
-        )?;
-        let cuts = if self.prefix_cache.is_enabled() {
-            prefix_cuts(&ids, &self.tokenizer.special, &media, &digests)
-        } else {
-            Vec::new()
-        };
-        Ok(PreparedPrompt {
-            ids,
+        let embeddings = self.encode(&prompt.media, &prompt.digests, &mut timings, dump)?;
+        let embeds = self.fuse(&prompt.ids, &embeddings)?;
+        Ok(EmbeddedPrompt {
+            ids: prompt.ids.clone(),
             embeds,
-            positions,
-            rope_delta,
-            cuts,
-            start,
+            positions: prompt.positions.clone(),
+            rope_delta: prompt.rope_delta,
+            cuts: prompt.cuts.clone(),
+            start: prompt.start,
             timings,
         })
     }
@@ -216,7 +185,7 @@ impl Pipeline {
     /// Token embeddings with the placeholder rows replaced, in order, by the encoders' rows.
     pub(crate) fn fuse(&self, ids: &[u32], e: &Embeddings) -> Result<Tensor, PipelineError> {
         let text = self.thinker.text.embed(ids)?.squeeze(0)?;
-        let special = &self.tokenizer.special;
+        let special = &self.tokenizer().special;
         let source = |id: u32| -> Option<(usize, &'static str)> {
             if id == special.audio_pad {
                 Some((0, "audio"))

@@ -8,9 +8,8 @@ use std::ops::ControlFlow;
 use serde::Serialize;
 
 use super::driving_prompt::driving_user_text;
-use super::media::decode_audio;
 use super::request::{AudioInput, Conversation, MediaInput, PlanInputs, PlanRequest};
-use super::{GenerateOutput, Pipeline, PipelineError};
+use super::{Finish, GenerateOutput, Pipeline, PipelineError, PreparedRequest};
 use crate::audio::arousal::{acoustic_arousal, ArousalRanges};
 use crate::audio::wav::AudioClip;
 use crate::dump::Dump;
@@ -52,20 +51,42 @@ impl Pipeline {
         dump: Option<&mut Dump>,
         on_text: impl FnMut(&str) -> ControlFlow<()>,
     ) -> Result<PlanOutput, PipelineError> {
-        // Decode the command once: the arousal and the model see the same samples.
-        let audio = req
-            .audio
-            .as_ref()
-            .map(|a| decode_audio(a, &self.limits.audio).map(|clip| (a, clip)))
-            .transpose()?;
-        let conversation = self.plan_conversation(req, audio.as_ref().map(|(_, c)| c.clone()))?;
-        let generation = self.run(&conversation, &req.options, dump, on_text)?;
-        let audio = audio.as_ref().map(|(input, clip)| (clip, origin(input)));
-        self.finish_plan(
-            generation,
-            audio.as_ref().map(|(c, o)| (*c, o.as_str())),
-            &req.inputs,
-        )
+        let prepared = self.preprocessor.prepare_plan(req)?;
+        self.complete(&prepared, dump, on_text)
+    }
+
+    /// Runs a prepared request to its plan.
+    pub fn complete(
+        &self,
+        req: &PreparedRequest,
+        dump: Option<&mut Dump>,
+        on_text: impl FnMut(&str) -> ControlFlow<()>,
+    ) -> Result<PlanOutput, PipelineError> {
+        let generation = self.generate(&req.prompt, &req.options, dump, on_text)?;
+        self.finish_request(generation, &req.finish)
+    }
+
+    /// What a request's generation is turned into: a driving request's plan ([`Pipeline::finish_plan`]),
+    /// or a chat's text parsed as a plan and checked from its `ego` extension.
+    pub(crate) fn finish_request(
+        &self,
+        generation: GenerateOutput,
+        finish: &Finish,
+    ) -> Result<PlanOutput, PipelineError> {
+        match finish {
+            Finish::Plan { audio, inputs } => self.finish_plan(
+                generation,
+                audio.as_ref().map(|(clip, origin)| (clip, origin.as_str())),
+                inputs,
+            ),
+            Finish::Chat { ego } => {
+                let parser = PlanParser::new(self.plan_frame, WAYPOINT_SPACING_S)?;
+                let mut plan = parser.parse(&generation.text);
+                plan.ego = ego.clone();
+                self.check_plan(&mut plan, ego.as_ref())?;
+                Ok(PlanOutput { generation, plan })
+            }
+        }
     }
 
     /// The plan parsed from a generation, with the acoustic arousal of the command's samples (at
@@ -107,63 +128,62 @@ impl Pipeline {
     pub fn check_plan(&self, plan: &mut Plan, ego: Option<&EgoState>) -> Result<(), PipelineError> {
         kinematics::apply(plan, ego, &self.plan_checks).map_err(PipelineError::InfeasiblePlan)
     }
+}
 
-    /// The conversation of a driving request: system prompt, then the user turn's parts in the
-    /// requested order (image or video, audio, text by default).
-    pub(crate) fn plan_conversation(
-        &self,
-        req: &PlanRequest,
-        audio: Option<AudioClip>,
-    ) -> Result<Conversation, PipelineError> {
-        let visual = match (&req.image, req.frames.is_empty()) {
-            (Some(_), false) => {
-                return Err(PipelineError::InvalidRequest(
-                    "give either an image or frames, not both".into(),
-                ))
-            }
-            (Some(image), true) => Some(Part::Image(MediaInput::Image(image.clone()))),
-            (None, false) => Some(Part::Video(MediaInput::Video {
-                frames: req.frames.clone(),
-                fps: req.fps.unwrap_or(crate::vision::video::DEFAULT_FPS),
-                audio_track: None,
-            })),
-            (None, true) => None,
-        };
-        let audio = audio.map(|clip| Part::Audio(MediaInput::Audio(AudioInput::Samples(clip))));
-        let text = Part::Text(driving_user_text(
-            req.prompt.as_deref(),
-            req.inputs.ego.as_ref(),
-        )?);
-        let order = req
-            .order
-            .clone()
-            .unwrap_or_else(|| vec![PartKind::Image, PartKind::Audio, PartKind::Text]);
-        let mut slots = [visual, audio, Some(text)];
-        let mut parts = Vec::new();
-        for kind in order {
-            let slot = match kind {
-                PartKind::Image | PartKind::Video => 0,
-                PartKind::Audio => 1,
-                PartKind::Text => 2,
-            };
-            if let Some(part) = slots[slot].take() {
-                parts.push(part);
-            }
+/// The conversation of a driving request: system prompt, then the user turn's parts in the
+/// requested order (image or video, audio, text by default).
+pub(crate) fn plan_conversation(
+    req: &PlanRequest,
+    audio: Option<AudioClip>,
+) -> Result<Conversation, PipelineError> {
+    let visual = match (&req.image, req.frames.is_empty()) {
+        (Some(_), false) => {
+            return Err(PipelineError::InvalidRequest(
+                "give either an image or frames, not both".into(),
+            ))
         }
-        // Parts the order did not name keep their default place at the end.
-        parts.extend(slots.into_iter().flatten());
-        let system = req
-            .system
-            .clone()
-            .unwrap_or_else(|| DRIVING_SYSTEM_PROMPT.trim_end().to_string());
-        Ok(vec![
-            Message::text("system", system),
-            Message {
-                role: "user".into(),
-                parts,
-            },
-        ])
+        (Some(image), true) => Some(Part::Image(MediaInput::Image(image.clone()))),
+        (None, false) => Some(Part::Video(MediaInput::Video {
+            frames: req.frames.clone(),
+            fps: req.fps.unwrap_or(crate::vision::video::DEFAULT_FPS),
+            audio_track: None,
+        })),
+        (None, true) => None,
+    };
+    let audio = audio.map(|clip| Part::Audio(MediaInput::Audio(AudioInput::Samples(clip))));
+    let text = Part::Text(driving_user_text(
+        req.prompt.as_deref(),
+        req.inputs.ego.as_ref(),
+    )?);
+    let order = req
+        .order
+        .clone()
+        .unwrap_or_else(|| vec![PartKind::Image, PartKind::Audio, PartKind::Text]);
+    let mut slots = [visual, audio, Some(text)];
+    let mut parts = Vec::new();
+    for kind in order {
+        let slot = match kind {
+            PartKind::Image | PartKind::Video => 0,
+            PartKind::Audio => 1,
+            PartKind::Text => 2,
+        };
+        if let Some(part) = slots[slot].take() {
+            parts.push(part);
+        }
     }
+    // Parts the order did not name keep their default place at the end.
+    parts.extend(slots.into_iter().flatten());
+    let system = req
+        .system
+        .clone()
+        .unwrap_or_else(|| DRIVING_SYSTEM_PROMPT.trim_end().to_string());
+    Ok(vec![
+        Message::text("system", system),
+        Message {
+            role: "user".into(),
+            parts,
+        },
+    ])
 }
 
 pub(crate) fn origin(audio: &AudioInput) -> String {

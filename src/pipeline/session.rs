@@ -36,6 +36,7 @@ pub use job::{PrefixReport, SessionJob, SessionStep, StepReport};
 
 use super::media::prepare;
 use super::multimodal::Embeddings;
+use super::plan::plan_conversation;
 use super::request::{
     AudioInput, Conversation, EncodedMedia, MediaInput, PlanInputs, PlanRequest, RequestOptions,
 };
@@ -45,11 +46,10 @@ use crate::audio::wav::AudioClip;
 use crate::model::audio_encoder::output_len;
 use crate::model::audio_stream::StreamError;
 use crate::model::kv_cache::KvCache;
-use crate::model::rope::{rope_index, RopeInputs};
+use crate::model::rope::RopeInputs;
 use crate::model::text::Positions3;
 use crate::prompt::conversation::Part;
-use crate::prompt::placeholders::{expand, PlaceholderCounts};
-use crate::prompt::template;
+use crate::prompt::placeholders::PlaceholderCounts;
 use rows::{first_row_of_chunk, AudioRows};
 
 /// A camera frame of the session; frames compare by sequence number (the session numbers them).
@@ -255,7 +255,9 @@ impl DrivingSession {
         let mel = self
             .mel
             .get_or_insert_with(|| {
-                Arc::new(LogMelSpectrogram::new(p.processors.mel.config().clone()))
+                Arc::new(LogMelSpectrogram::new(
+                    p.preprocessor.processors.mel.config().clone(),
+                ))
             })
             .clone();
         let rows = AudioRows::new(
@@ -284,7 +286,7 @@ impl DrivingSession {
         else {
             return Err(no_command());
         };
-        let max_s = p.limits.audio.max_duration_s;
+        let max_s = p.preprocessor.limits.audio.max_duration_s;
         let duration_s =
             (command.samples.len() + samples.len()) as f64 / command.spec.input_rate_hz as f64;
         if duration_s > max_s {
@@ -391,8 +393,9 @@ impl DrivingSession {
             &prefix.image_grids,
             out.features.n_frames,
         )?;
-        p.check_context(ids.len(), spec.options.generate.max_new_tokens)?;
-        let checked = prefix.matches(&ids, &positions, n_rows, p.tokenizer.special.audio_pad);
+        p.preprocessor
+            .check_context(ids.len(), spec.options.generate.max_new_tokens)?;
+        let checked = prefix.matches(&ids, &positions, n_rows, p.tokenizer().special.audio_pad);
         if !checked {
             tracing::warn!("the cached prefix differs from the full prompt; prefilling it again");
         }
@@ -516,7 +519,8 @@ fn build_prefix(
                 .collect(),
         })
         .collect();
-    let media = prepare(&visual, &p.processors, &p.limits, &opts)?;
+    let pre = &p.preprocessor;
+    let media = prepare(&visual, &pre.processors, &pre.limits, &opts)?;
     // Any audio length gives the same ids and positions before the audio: use the shortest.
     let frames_for_one_row = (1..).find(|&f| output_len(f) == 1).unwrap_or(4);
     let counts = PlaceholderCounts {
@@ -531,8 +535,8 @@ fn build_prefix(
     let (ids, positions, _) =
         prompt_ids(p, &conversation, &counts, &image_grids, frames_for_one_row)?;
     // The prefix alone must fit the context; the whole command is checked at its end.
-    p.check_context(ids.len(), 0)?;
-    let special = &p.tokenizer.special;
+    pre.check_context(ids.len(), 0)?;
+    let special = &pre.tokenizer.special;
     let at = ids
         .iter()
         .position(|&t| t == special.audio_pad)
@@ -574,19 +578,9 @@ fn prompt_ids(
     image_grids: &[[usize; 3]],
     audio_frames: usize,
 ) -> Result<(Vec<u32>, Positions3, i64), PipelineError> {
-    let rendered = template::render(conversation, &p.tokenizer.names, true);
-    let ids = p.tokenizer.encode(&rendered)?;
-    let cfg = p.thinker.config();
-    let ids = expand(
+    let ids = p.preprocessor.prompt_ids(conversation, counts)?;
+    let (positions, rope_delta) = p.preprocessor.positions(
         &ids,
-        &p.tokenizer.special,
-        counts,
-        cfg.position_id_per_seconds,
-        cfg.seconds_per_chunk,
-    )?;
-    let (positions, rope_delta) = rope_index(
-        &ids,
-        &p.thinker.rope_tokens(p.tokenizer.special.vision_bos),
         &RopeInputs {
             image_grid_thw: image_grids,
             audio_feature_lengths: &[audio_frames],
@@ -606,7 +600,7 @@ fn driving_conversation(
 ) -> Result<Conversation, PipelineError> {
     let placeholder = AudioClip {
         samples: Vec::new(),
-        sample_rate_hz: p.processors.mel.config().sampling_rate,
+        sample_rate_hz: p.preprocessor.processors.mel.config().sampling_rate,
     };
     let req = PlanRequest {
         image: spec.frame.as_ref().map(|f| (*f.image).clone()),
@@ -619,7 +613,7 @@ fn driving_conversation(
         },
         ..PlanRequest::default()
     };
-    let conversation = p.plan_conversation(&req, Some(placeholder))?;
+    let conversation = plan_conversation(&req, Some(placeholder))?;
     debug_assert!(conversation
         .iter()
         .flat_map(|m| &m.parts)

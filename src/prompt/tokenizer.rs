@@ -77,6 +77,7 @@ impl Default for SpecialTokenNames {
     }
 }
 
+#[derive(Clone)]
 pub struct Tokenizer {
     inner: tokenizers::Tokenizer,
     pub names: SpecialTokenNames,

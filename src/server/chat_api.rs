@@ -61,25 +61,30 @@ pub async fn handle(
     let limits = app.limits.clone();
     let messages = req.messages;
     let ego = check_ego(req.ego)?;
-    let ego_for_prompt = ego.clone();
-    let (conversation, checked) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
-        let checked = check_options(&options, &limits)?;
+    let engine = app.engine.clone();
+    // Validation and preprocessing (media, template, token counting) on the blocking pool: the
+    // model's thread only runs the model.
+    let (task, deadline) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
+        let Checked { options, deadline } = check_options(&options, &limits)?;
         let mut conversation = conversation(messages, &limits)?;
-        if let Some(ego) = &ego_for_prompt {
+        if let Some(ego) = &ego {
             add_ego_context(&mut conversation, ego)?;
         }
-        Ok((conversation, checked))
+        let task = match engine.preprocessor()? {
+            Some(pre) => Task::Prepared(Box::new(pre.prepare_chat(&conversation, options, ego)?)),
+            None => Task::Chat {
+                conversation,
+                options,
+                ego,
+            },
+        };
+        Ok((task, deadline))
     })
     .await
     .map_err(|e| ApiError::internal(format!("request validation did not finish: {e}")))??;
-    let Checked { options, deadline } = checked;
     let job = app.engine.submit(Submission {
         id: id.clone(),
-        task: Task::Chat {
-            conversation,
-            options,
-            ego,
-        },
+        task,
         deadline: Some(deadline),
     })?;
     let writer = ChunkWriter {

@@ -185,6 +185,14 @@ impl From<EngineError> for ApiError {
     }
 }
 
+/// A pipeline error of the validation stage (preprocessing): mapped as the engine maps the
+/// backend's, so a request gets the same status whichever side refused it.
+impl From<PipelineError> for ApiError {
+    fn from(e: PipelineError) -> Self {
+        ApiError::from(EngineError::from(e))
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         if self.kind == ErrorKind::Internal {

@@ -92,12 +92,22 @@ pub async fn handle(
         }
     };
     let limits = app.limits.clone();
-    let (request, deadline) = tokio::task::spawn_blocking(move || check_plan(raw, &limits))
-        .await
-        .map_err(|e| ApiError::internal(format!("request validation did not finish: {e}")))??;
+    let engine = app.engine.clone();
+    // Validation and preprocessing (media decoding, resizing, log-mel, templating, token counting)
+    // on the blocking pool: the model's thread only runs the model.
+    let (task, deadline) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
+        let (request, deadline) = check_plan(raw, &limits)?;
+        let task = match engine.preprocessor()? {
+            Some(pre) => Task::Prepared(Box::new(pre.prepare_plan(&request)?)),
+            None => Task::Plan(Box::new(request)),
+        };
+        Ok((task, deadline))
+    })
+    .await
+    .map_err(|e| ApiError::internal(format!("request validation did not finish: {e}")))??;
     let job = app.engine.submit(Submission {
         id: id.clone(),
-        task: Task::Plan(Box::new(request)),
+        task,
         deadline: Some(deadline),
     })?;
     let model = app.model_name();

@@ -437,6 +437,7 @@ fn describe(task: &Task) -> (String, Option<String>) {
             );
             (summary, last_text)
         }
+        Task::Prepared(req) => (format!("prepared {} tokens", req.prompt_tokens()), None),
         Task::Session(job) => (format!("session step {}", job.step.name()), None),
     }
 }

@@ -1,6 +1,7 @@
 //! Window and mel filter bank of the Whisper front end, as transformers builds them.
 
 /// One triangular filter: its non-zero weights from FFT bin `start` on.
+#[derive(Clone)]
 pub(super) struct MelFilter {
     pub start: usize,
     pub weights: Vec<f64>,

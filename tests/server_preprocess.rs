@@ -1,0 +1,117 @@
+//! Preprocessing off the model thread (issue 12): the server's validation stage decodes, resizes and
+//! computes the log-mel features of a request's media, renders and tokenizes its prompt, on tokio's
+//! blocking pool; the model's worker thread receives the prepared request and only runs the model.
+
+mod server_support;
+
+use base64::Engine as _;
+use echovla::engine::WORKER_THREAD_NAME;
+use echovla::server::ServerConfig;
+use serde_json::json;
+use server_support::{checked_json, jpeg_bytes, wav_bytes, Spec, TestServer};
+
+fn b64(bytes: &[u8]) -> String {
+    base64::engine::general_purpose::STANDARD.encode(bytes)
+}
+
+#[tokio::test]
+async fn media_requests_are_prepared_before_the_model_thread() {
+    let spec = Spec::load();
+    let server = TestServer::tiny(ServerConfig::default()).await;
+    let pre = server
+        .engine
+        .preprocessor()
+        .expect("a ready engine admits work")
+        .expect("the pipeline backend publishes its preprocessor");
+    assert!(pre.threads().is_empty(), "{:?}", pre.threads());
+    let client = reqwest::Client::new();
+    let jpeg = jpeg_bytes(320, 240);
+    let wav = wav_bytes(1.0, 22_050);
+    // A camera image and a spoken command at another rate (decode, resize, resample, log-mel).
+    let plan = json!({
+        "image": b64(&jpeg),
+        "audio": b64(&wav),
+        "prompt": "go",
+        "options": {"max_new_tokens": 2}
+    });
+    let r = client
+        .post(server.url("/v1/plan"))
+        .json(&plan)
+        .send()
+        .await
+        .expect("POST /v1/plan");
+    let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
+    assert_eq!(status, 200, "{body}");
+    assert!(
+        body["timings"]["preprocess_ms"].as_f64().unwrap_or(0.0) > 0.0,
+        "{body}"
+    );
+    assert!(
+        body["timings"]["vision_encoder_ms"].as_f64().unwrap_or(0.0) > 0.0,
+        "{body}"
+    );
+    // The same media through the OpenAI route.
+    let chat = json!({
+        "messages": [{"role": "user", "content": [
+            {"type": "image_url", "image_url": {"url": format!("data:image/jpeg;base64,{}", b64(&jpeg))}},
+            {"type": "input_audio", "input_audio": {"data": b64(&wav), "format": "wav"}},
+            {"type": "text", "text": "go"}
+        ]}],
+        "max_tokens": 2
+    });
+    let r = client
+        .post(server.url("/v1/chat/completions"))
+        .json(&chat)
+        .send()
+        .await
+        .expect("POST /v1/chat/completions");
+    let (status, body) = checked_json(&spec, "/v1/chat/completions", "post", r).await;
+    assert_eq!(status, 200, "{body}");
+    let threads = pre.threads();
+    assert_eq!(
+        threads.values().sum::<u64>(),
+        2,
+        "each request prepared once: {threads:?}"
+    );
+    assert!(
+        !threads.contains_key(WORKER_THREAD_NAME),
+        "the model's thread prepared a prompt: {threads:?}"
+    );
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn a_prompt_over_the_context_is_refused_in_validation() {
+    let spec = Spec::load();
+    let server = TestServer::tiny(ServerConfig {
+        limits: echovla::server::Limits {
+            max_context_tokens: Some(64),
+            ..Default::default()
+        },
+        ..ServerConfig::default()
+    })
+    .await;
+    let r = reqwest::Client::new()
+        .post(server.url("/v1/plan"))
+        .json(&json!({"image": b64(&jpeg_bytes(64, 48)), "prompt": "go"}))
+        .send()
+        .await
+        .expect("POST /v1/plan");
+    let (status, body) = checked_json(&spec, "/v1/plan", "post", r).await;
+    assert_eq!(status, 413, "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .is_some_and(|m| m.contains("context of 64 tokens")),
+        "{body}"
+    );
+    // Refused before the queue: the engine never saw a job.
+    let metrics = server.metrics().await;
+    let jobs: f64 = metrics
+        .lines()
+        .filter(|l| l.starts_with("echovla_jobs_total{"))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum();
+    assert_eq!(jobs, 0.0, "{metrics}");
+    server.stop().await;
+}
