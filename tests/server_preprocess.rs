@@ -3,12 +3,17 @@
 //! blocking pool; the model's worker thread receives the prepared request and only runs the model.
 
 mod server_support;
+mod ws_support;
+
+use std::sync::Arc;
+use std::time::Duration;
 
 use base64::Engine as _;
 use echovla::engine::WORKER_THREAD_NAME;
 use echovla::server::ServerConfig;
 use serde_json::json;
 use server_support::{checked_json, jpeg_bytes, wav_bytes, Spec, TestServer};
+use ws_support::{fixture, Client, WsSpec, IMAGE, SPEECH};
 
 fn b64(bytes: &[u8]) -> String {
     base64::engine::general_purpose::STANDARD.encode(bytes)
@@ -113,5 +118,31 @@ async fn a_prompt_over_the_context_is_refused_in_validation() {
         .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
         .sum();
     assert_eq!(jobs, 0.0, "{metrics}");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_prefix_is_prepared_before_the_model_thread() {
+    let server = TestServer::tiny(ServerConfig::default()).await;
+    let pre = server
+        .engine
+        .preprocessor()
+        .expect("a ready engine admits work")
+        .expect("the pipeline backend publishes its preprocessor");
+    let (mut c, _) = Client::open(&server.base, Arc::new(WsSpec::load())).await;
+    c.frame(fixture(IMAGE), 0.0).await;
+    let start = json!({"audio_format": "wav", "options": {"max_new_tokens": 4}});
+    c.command("c1", start, &fixture(SPEECH), 3200, Duration::ZERO)
+        .await;
+    let (_, plan) = c.result_of("c1").await;
+    assert_eq!(plan["type"], "plan", "{plan}");
+    let threads = pre.threads();
+    // The frame's prefix, prepared once: the command starts on the prefix the session holds.
+    assert_eq!(threads.values().sum::<u64>(), 1, "{threads:?}");
+    assert!(
+        !threads.contains_key(WORKER_THREAD_NAME),
+        "the model's thread prepared the prefix: {threads:?}"
+    );
+    c.close().await;
     server.stop().await;
 }

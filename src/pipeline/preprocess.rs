@@ -120,7 +120,7 @@ impl Preprocessor {
         opts: &RequestOptions,
     ) -> Result<PreparedPrompt, PipelineError> {
         let start = Instant::now();
-        self.threads.note_current();
+        self.note_thread();
         let media = media::prepare(conversation, &self.processors, &self.limits, opts)?;
         let ids = self.prompt_ids(conversation, &media.counts)?;
         self.check_context(ids.len(), opts.generate.max_new_tokens)?;
@@ -219,6 +219,11 @@ impl Preprocessor {
             Some(limit) => limit.min(self.max_position_embeddings),
             None => self.max_position_embeddings,
         }
+    }
+
+    /// Counts a prompt (or a session's prefix) prepared on the current thread.
+    pub(crate) fn note_thread(&self) {
+        self.threads.note_current();
     }
 
     /// The names of the threads that prepared prompts, with how many each (unnamed threads as

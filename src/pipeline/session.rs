@@ -20,6 +20,7 @@
 //! happened.
 
 mod job;
+mod prefix;
 mod rows;
 #[cfg(test)]
 mod tests;
@@ -33,17 +34,16 @@ use serde::Serialize;
 
 pub use crate::model::audio_stream::ClampPolicy;
 pub use job::{PrefixReport, SessionJob, SessionStep, StepReport};
+pub use prefix::PreparedPrefix;
 
-use super::media::prepare;
 use super::multimodal::Embeddings;
 use super::plan::plan_conversation;
 use super::request::{
     AudioInput, Conversation, EncodedMedia, MediaInput, PlanInputs, PlanRequest, RequestOptions,
 };
-use super::{Pipeline, PipelineError, PlanOutput, Prefilled, Timings};
+use super::{Pipeline, PipelineError, PlanOutput, Prefilled, Preprocessor, Timings};
 use crate::audio::mel::LogMelSpectrogram;
 use crate::audio::wav::AudioClip;
-use crate::model::audio_encoder::output_len;
 use crate::model::audio_stream::StreamError;
 use crate::model::kv_cache::KvCache;
 use crate::model::rope::RopeInputs;
@@ -213,6 +213,28 @@ impl DrivingSession {
         p: &Pipeline,
         spec: &PrefixSpec,
     ) -> Result<PrefixReport, PipelineError> {
+        self.use_prefix(p, spec, None)
+    }
+
+    /// Whether the cache holds the prefix of `spec` now (a step on it needs no preparation).
+    pub fn holds_prefix(&self, spec: &PrefixSpec) -> bool {
+        self.cache.is_some() && self.prefix.as_ref().is_some_and(|p| p.spec == *spec)
+    }
+
+    /// What a failed [`DrivingSession::prepare_prefix`] leaves: no command, no prefix (the steps
+    /// call it when the prefix failed in its preparation, before the model).
+    pub fn prefix_failed(&mut self) {
+        self.command = None;
+        self.prefix = None;
+    }
+
+    /// [`DrivingSession::prepare_prefix`], the host work done already where `prepared` is `spec`'s.
+    pub(crate) fn use_prefix(
+        &mut self,
+        p: &Pipeline,
+        spec: &PrefixSpec,
+        prepared: Option<&PreparedPrefix>,
+    ) -> Result<PrefixReport, PipelineError> {
         self.command = None;
         if let (Some(prefix), Some(cache)) = (&self.prefix, &mut self.cache) {
             if prefix.spec == *spec {
@@ -225,9 +247,17 @@ impl DrivingSession {
             }
         }
         self.prefix = None;
-        let start = Instant::now();
-        let mut timings = Timings::default();
-        let (prefix, embeds) = build_prefix(p, spec, &mut timings)?;
+        let here;
+        let prepared = match prepared.filter(|prepared| prepared.spec == *spec) {
+            Some(prepared) => prepared,
+            None => {
+                here = PreparedPrefix::new(&p.preprocessor, spec)?;
+                &here
+            }
+        };
+        let start = prepared.start;
+        let mut timings = prepared.timings;
+        let (prefix, embeds) = build_prefix(p, prepared, &mut timings)?;
         let cache = self.cache.get_or_insert_with(|| p.thinker.text.new_cache());
         cache.truncate(0);
         let t = Instant::now();
@@ -251,7 +281,19 @@ impl DrivingSession {
         prefix: &PrefixSpec,
         spec: CommandSpec,
     ) -> Result<PrefixReport, PipelineError> {
-        let report = self.prepare_prefix(p, prefix)?;
+        self.open_command(p, prefix, spec, None)
+    }
+
+    /// [`DrivingSession::start_command`] with the prefix's host work done already where
+    /// `prepared` is `prefix`'s.
+    pub(crate) fn open_command(
+        &mut self,
+        p: &Pipeline,
+        prefix: &PrefixSpec,
+        spec: CommandSpec,
+        prepared: Option<&PreparedPrefix>,
+    ) -> Result<PrefixReport, PipelineError> {
+        let report = self.use_prefix(p, prefix, prepared)?;
         let mel = self
             .mel
             .get_or_insert_with(|| {
@@ -376,7 +418,7 @@ impl DrivingSession {
         }
         let t = Instant::now();
         let conversation = driving_conversation(
-            p,
+            &p.preprocessor,
             &prefix.spec,
             spec.prompt.as_deref(),
             spec.inputs.ego.as_ref(),
@@ -387,7 +429,7 @@ impl DrivingSession {
             videos: Vec::new(),
         };
         let (ids, positions, rope_delta) = prompt_ids(
-            p,
+            &p.preprocessor,
             &conversation,
             &counts,
             &prefix.image_grids,
@@ -494,76 +536,22 @@ impl Prefix {
     }
 }
 
-/// The prefix of `spec` and its input embeddings.
+/// A prepared prefix through the vision tower, and its input embeddings.
 fn build_prefix(
     p: &Pipeline,
-    spec: &PrefixSpec,
+    prepared: &PreparedPrefix,
     timings: &mut Timings,
 ) -> Result<(Prefix, Tensor), PipelineError> {
-    let t = Instant::now();
-    let opts = RequestOptions {
-        min_pixels: spec.min_pixels,
-        max_pixels: spec.max_pixels,
-        ..RequestOptions::default()
-    };
-    let conversation = driving_conversation(p, spec, None, None)?;
-    let visual: Conversation = conversation
-        .iter()
-        .map(|m| crate::prompt::conversation::Message {
-            role: m.role.clone(),
-            parts: m
-                .parts
-                .iter()
-                .filter(|part| !matches!(part, Part::Audio(_)))
-                .cloned()
-                .collect(),
-        })
-        .collect();
-    let pre = &p.preprocessor;
-    let media = prepare(&visual, &pre.processors, &pre.limits, &opts)?;
-    // Any audio length gives the same ids and positions before the audio: use the shortest.
-    let frames_for_one_row = (1..).find(|&f| output_len(f) == 1).unwrap_or(4);
-    let counts = PlaceholderCounts {
-        audio_tokens: vec![1],
-        ..media.counts.clone()
-    };
-    let image_grids = media
-        .images
-        .as_ref()
-        .map(|i| i.grid_thw.clone())
-        .unwrap_or_default();
-    let (ids, positions, _) =
-        prompt_ids(p, &conversation, &counts, &image_grids, frames_for_one_row)?;
-    // The prefix alone must fit the context; the whole command is checked at its end.
-    pre.check_context(ids.len(), 0)?;
-    let special = &pre.tokenizer.special;
-    let at = ids
-        .iter()
-        .position(|&t| t == special.audio_pad)
-        .filter(|&i| i > 0 && ids[i - 1] == special.audio_bos)
-        .ok_or_else(|| {
-            PipelineError::InvalidRequest(
-                "the driving prompt has no <|audio_bos|><|AUDIO|> after its prefix".into(),
-            )
-        })?;
-    let audio_start = positions.t[at];
-    timings.preprocess_ms = ms(t);
-    let embeddings = p.encode(
-        &media,
-        &super::prefix_cache::MediaDigests::of(&media),
-        timings,
-        None,
-    )?;
-    let prefix_ids = ids[..at].to_vec();
-    let embeds = p.fuse(&prefix_ids, &embeddings)?;
+    let embeddings = p.encode(&prepared.media, &prepared.digests, timings, None)?;
+    let embeds = p.fuse(&prepared.ids, &embeddings)?;
     Ok((
         Prefix {
-            spec: spec.clone(),
-            ids: prefix_ids,
-            positions: positions.slice(0, at),
-            audio_start,
-            image_tokens: media.counts.image_tokens.clone(),
-            image_grids,
+            spec: prepared.spec.clone(),
+            ids: prepared.ids.clone(),
+            positions: prepared.positions.clone(),
+            audio_start: prepared.audio_start,
+            image_tokens: prepared.media.counts.image_tokens.clone(),
+            image_grids: prepared.image_grids.clone(),
             image_embeds: embeddings.image,
         },
         embeds,
@@ -572,14 +560,14 @@ fn build_prefix(
 
 /// Ids (placeholders expanded), positions and `rope_deltas` of a driving conversation.
 fn prompt_ids(
-    p: &Pipeline,
+    pre: &Preprocessor,
     conversation: &Conversation,
     counts: &PlaceholderCounts,
     image_grids: &[[usize; 3]],
     audio_frames: usize,
 ) -> Result<(Vec<u32>, Positions3, i64), PipelineError> {
-    let ids = p.preprocessor.prompt_ids(conversation, counts)?;
-    let (positions, rope_delta) = p.preprocessor.positions(
+    let ids = pre.prompt_ids(conversation, counts)?;
+    let (positions, rope_delta) = pre.positions(
         &ids,
         &RopeInputs {
             image_grid_thw: image_grids,
@@ -593,14 +581,14 @@ fn prompt_ids(
 /// The conversation [`Pipeline::plan`] builds for this prefix and prompt (the audio part's samples
 /// are not read: rendering needs only its place).
 fn driving_conversation(
-    p: &Pipeline,
+    pre: &Preprocessor,
     spec: &PrefixSpec,
     prompt: Option<&str>,
     ego: Option<&crate::plan::ego::EgoState>,
 ) -> Result<Conversation, PipelineError> {
     let placeholder = AudioClip {
         samples: Vec::new(),
-        sample_rate_hz: p.preprocessor.processors.mel.config().sampling_rate,
+        sample_rate_hz: pre.processors.mel.config().sampling_rate,
     };
     let req = PlanRequest {
         image: spec.frame.as_ref().map(|f| (*f.image).clone()),

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use super::{CommandSpec, DrivingSession, PrefixSpec, SessionPlan};
+use super::{CommandSpec, DrivingSession, PrefixSpec, PreparedPrefix, SessionPlan};
 use crate::pipeline::{Pipeline, PipelineError, Timings};
 
 /// One step of a session, run on the model's thread.
@@ -14,6 +14,9 @@ use crate::pipeline::{Pipeline, PipelineError, Timings};
 pub struct SessionJob {
     pub session: Arc<Mutex<DrivingSession>>,
     pub step: SessionStep,
+    /// The host work of the step's prefix, done before the queue (a `Prefix` or `Start` step on a
+    /// frame the session does not hold); the worker prepares it itself when `None`.
+    pub prefix: Option<Arc<PreparedPrefix>>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -80,7 +83,17 @@ pub enum StepReport {
 
 impl SessionJob {
     pub fn new(session: Arc<Mutex<DrivingSession>>, step: SessionStep) -> Self {
-        Self { session, step }
+        Self {
+            session,
+            step,
+            prefix: None,
+        }
+    }
+
+    /// The step with its prefix prepared.
+    pub fn with_prefix(mut self, prefix: Arc<PreparedPrefix>) -> Self {
+        self.prefix = Some(prefix);
+        self
     }
 
     /// Runs the step; `on_text` streams generated text (only `End` generates) and may cancel.
@@ -100,10 +113,15 @@ impl SessionJob {
             }
         };
         Ok(match &self.step {
-            SessionStep::Prefix(spec) => StepReport::Prefix(session.prepare_prefix(p, spec)?),
-            SessionStep::Start { prefix, command } => {
-                StepReport::Started(session.start_command(p, prefix, (**command).clone())?)
+            SessionStep::Prefix(spec) => {
+                StepReport::Prefix(session.use_prefix(p, spec, self.prefix.as_deref())?)
             }
+            SessionStep::Start { prefix, command } => StepReport::Started(session.open_command(
+                p,
+                prefix,
+                (**command).clone(),
+                self.prefix.as_deref(),
+            )?),
             SessionStep::Audio(samples) => StepReport::Audio {
                 rows_cached: session.push_audio(p, samples)?,
             },

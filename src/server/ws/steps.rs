@@ -1,14 +1,20 @@
 //! The session's model steps in order, at most one on the engine at a time: the session state
 //! travels with each step, so the next may only start when the last is done. Audio that arrives while
-//! a step runs is merged into one step, and a newer frame's prefix replaces a waiting one.
+//! a step runs is merged into one step, and a newer frame's prefix replaces a waiting one. A step on
+//! a frame the session does not hold has its prefix prepared first (the frame decoded and resized,
+//! the prompt tokenized) on tokio's blocking pool, so the model's thread only runs the model on it.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use crate::engine::{Engine, EngineError, Event, JobHandle, Submission, Task};
-use crate::pipeline::session::{DrivingSession, SessionJob, SessionStep, StepReport};
-use crate::pipeline::PipelineError;
+use tokio::task::JoinHandle;
+
+use crate::engine::{CancelReason, Engine, EngineError, Event, JobHandle, Submission, Task};
+use crate::pipeline::session::{
+    DrivingSession, PrefixSpec, PreparedPrefix, SessionJob, SessionStep, StepReport,
+};
+use crate::pipeline::{PipelineError, Preprocessor};
 
 /// How long a step refused by a full queue waits before it is offered again.
 const RETRY_AFTER_FULL: Duration = Duration::from_millis(50);
@@ -42,11 +48,22 @@ struct InFlight {
     step: Step,
 }
 
+/// A step whose prefix is being prepared, before it is submitted.
+struct Preparing {
+    task: JoinHandle<Result<PreparedPrefix, PipelineError>>,
+    step: Step,
+    /// Its command was dropped meanwhile: it ends cancelled, never submitted.
+    cancelled: bool,
+}
+
 pub struct Steps {
     session: Arc<Mutex<DrivingSession>>,
     engine: Engine,
     session_id: String,
     waiting: VecDeque<Step>,
+    preparing: Option<Preparing>,
+    /// The next step to submit, its prefix prepared, refused by a full queue.
+    ready: Option<(Step, Option<Arc<PreparedPrefix>>)>,
     in_flight: Option<InFlight>,
     retry_at: Option<Instant>,
     submitted: u64,
@@ -82,6 +99,8 @@ impl Steps {
             engine,
             session_id,
             waiting: VecDeque::new(),
+            preparing: None,
+            ready: None,
             in_flight: None,
             retry_at: None,
             submitted: 0,
@@ -98,6 +117,18 @@ impl Steps {
     pub fn drop_command(&mut self, command: &str) {
         self.waiting
             .retain(|s| s.command.as_deref() != Some(command));
+        if self
+            .ready
+            .as_ref()
+            .is_some_and(|(s, _)| s.command.as_deref() == Some(command))
+        {
+            self.ready = None;
+        }
+        if let Some(p) = &mut self.preparing {
+            if p.step.command.as_deref() == Some(command) {
+                p.cancelled = true;
+            }
+        }
         if let Some(f) = &self.in_flight {
             if f.step.command.as_deref() == Some(command) {
                 f.handle.cancel();
@@ -107,7 +138,10 @@ impl Steps {
 
     /// Whether any step is queued or running.
     pub fn is_busy(&self) -> bool {
-        self.in_flight.is_some() || !self.waiting.is_empty()
+        self.in_flight.is_some()
+            || self.preparing.is_some()
+            || self.ready.is_some()
+            || !self.waiting.is_empty()
     }
 
     /// When a step refused by a full queue is offered again.
@@ -118,15 +152,69 @@ impl Steps {
     /// Offers the next step to the engine unless one is running. A step the engine refuses for good
     /// (loading, shutting down) comes back as a failed `Done`.
     pub fn pump(&mut self) -> Option<StepEvent> {
-        if self.in_flight.is_some() {
+        if self.in_flight.is_some() || self.preparing.is_some() {
             return None;
         }
         if self.retry_at.is_some_and(|t| Instant::now() < t) {
             return None;
         }
         self.retry_at = None;
-        let step = self.waiting.pop_front()?;
+        let (step, prefix) = match self.ready.take() {
+            Some(ready) => ready,
+            None => {
+                let step = self.waiting.pop_front()?;
+                match self.prefix_to_prepare(&step) {
+                    Ok(None) => (step, None),
+                    Ok(Some((pre, spec))) => {
+                        let task =
+                            tokio::task::spawn_blocking(move || PreparedPrefix::new(&pre, &spec));
+                        self.preparing = Some(Preparing {
+                            task,
+                            step,
+                            cancelled: false,
+                        });
+                        return None;
+                    }
+                    Err(e) => {
+                        return Some(StepEvent::Done {
+                            step,
+                            result: Err(e),
+                        })
+                    }
+                }
+            }
+        };
+        self.submit(step, prefix)
+    }
+
+    /// The preprocessor and the spec of a step's prefix when it needs preparing: a `Prefix` or
+    /// `Start` step on a frame the session does not hold, for a backend with a preprocessor.
+    fn prefix_to_prepare(
+        &self,
+        step: &Step,
+    ) -> Result<Option<(Arc<Preprocessor>, PrefixSpec)>, EngineError> {
+        let spec = match &step.step {
+            SessionStep::Prefix(spec) | SessionStep::Start { prefix: spec, .. } => spec,
+            _ => return Ok(None),
+        };
+        let Some(pre) = self.engine.preprocessor()? else {
+            return Ok(None);
+        };
+        // No step of this session runs now: the lock is free.
+        let held = self
+            .session
+            .lock()
+            .is_ok_and(|session| session.holds_prefix(spec));
+        Ok((!held).then(|| (pre, spec.clone())))
+    }
+
+    /// Submits a step; one refused by a full queue is offered again shortly.
+    fn submit(&mut self, step: Step, prefix: Option<Arc<PreparedPrefix>>) -> Option<StepEvent> {
         self.submitted += 1;
+        let mut job = SessionJob::new(self.session.clone(), step.step.clone());
+        if let Some(prefix) = &prefix {
+            job = job.with_prefix(prefix.clone());
+        }
         let submission = Submission {
             id: format!(
                 "{}-{}-{}",
@@ -134,7 +222,7 @@ impl Steps {
                 self.submitted,
                 step.step.name()
             ),
-            task: Task::Session(SessionJob::new(self.session.clone(), step.step.clone())),
+            task: Task::Session(job),
             deadline: step.deadline,
         };
         match self.engine.submit(submission) {
@@ -143,7 +231,7 @@ impl Steps {
                 None
             }
             Err(EngineError::QueueFull { .. }) => {
-                self.waiting.push_front(step);
+                self.ready = Some((step, prefix));
                 self.retry_at = Some(Instant::now() + RETRY_AFTER_FULL);
                 None
             }
@@ -154,9 +242,47 @@ impl Steps {
         }
     }
 
-    /// The running step's next event; waits forever while none runs (for `select!`).
+    /// The end of a prefix's preparation: the step submitted, or its `Done` (failed, cancelled).
+    fn prepared(
+        &mut self,
+        step: Step,
+        cancelled: bool,
+        joined: Result<Result<PreparedPrefix, PipelineError>, tokio::task::JoinError>,
+    ) -> Option<StepEvent> {
+        let result = match joined {
+            _ if cancelled => Err(EngineError::Cancelled(CancelReason::Requested)),
+            Ok(Ok(prefix)) => return self.submit(step, Some(Arc::new(prefix))),
+            Ok(Err(e)) => {
+                // As a prefix that failed on the worker leaves the session.
+                if let Ok(mut session) = self.session.lock() {
+                    session.prefix_failed();
+                }
+                Err(EngineError::from(e))
+            }
+            Err(e) => Err(EngineError::from(PipelineError::ServerFault(format!(
+                "the prefix's preparation did not finish: {e}"
+            )))),
+        };
+        Some(StepEvent::Done { step, result })
+    }
+
+    /// The running step's next event (a step whose prefix is being prepared is submitted once it
+    /// is); waits forever while none runs (for `select!`).
     pub async fn next(&mut self) -> StepEvent {
         loop {
+            if let Some(p) = self.preparing.as_mut() {
+                let joined = (&mut p.task).await;
+                let Some(Preparing {
+                    step, cancelled, ..
+                }) = self.preparing.take()
+                else {
+                    continue;
+                };
+                match self.prepared(step, cancelled, joined) {
+                    Some(event) => return event,
+                    None => continue,
+                }
+            }
             let Some(f) = self.in_flight.as_mut() else {
                 return std::future::pending().await;
             };
