@@ -3,9 +3,8 @@
 //!
 //! Front ends (HTTP, WebSocket) prepare chat and plan requests off the async threads with the
 //! backend's [`Engine::preprocessor`] (media, template, tokens: host work the worker never does),
-//! then call [`Engine::submit`] and read [`Event`]s from the returned
-//! [`JobHandle`]; dropping the handle, or cancelling its token, stops the work at the next token and
-//! frees its KV cache. Deadlines are checked at dequeue and between tokens. Batching can be added
+//! then call [`Engine::submit`] and read [`Event`]s from the returned [`JobHandle`]; dropping the
+//! handle, or cancelling its token, stops the work at the next token and frees its KV cache. Deadlines are checked at dequeue and between tokens. Batching can be added
 //! behind `submit` (the worker would take several jobs from `pop_batch` at once) without changing
 //! this interface.
 

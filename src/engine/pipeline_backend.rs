@@ -11,7 +11,10 @@ use super::backend::{Backend, Batcher, SequenceId, StepToken};
 use super::task::{Completion, Task};
 use crate::generate::FinishReason;
 use crate::pipeline::session::{SessionJob, StepReport};
-use crate::pipeline::{Pipeline, PipelineError, Preprocessor, RequestLimits, Sequence};
+use crate::pipeline::{
+    Pipeline, PipelineError, Preprocessor, RequestLimits, Sequence, WAYPOINT_SPACING_S,
+};
+use crate::plan::PlanParser;
 
 pub struct PipelineBackend {
     pipeline: Pipeline,
@@ -21,7 +24,7 @@ pub struct PipelineBackend {
 impl PipelineBackend {
     pub fn new(pipeline: Pipeline) -> Result<Self, PipelineError> {
         // A frame or spacing the parser refuses is a startup error, not every request's.
-        crate::plan::PlanParser::new(pipeline.plan_frame, crate::pipeline::WAYPOINT_SPACING_S)?;
+        PlanParser::new(pipeline.plan_frame, WAYPOINT_SPACING_S)?;
         Ok(Self {
             pipeline,
             sequences: HashMap::new(),

@@ -1,6 +1,7 @@
 //! What a request hands the pipeline: media as received (encoded bytes, with a name for errors), in
-//! the caller's order, plus generation options. Decoding happens inside the pipeline so that every
-//! front end (CLI, HTTP, WebSocket) shares one path and one set of limits.
+//! the caller's order, plus generation options. Decoding happens in the pipeline's
+//! [`Preprocessor`](super::Preprocessor) so that every front end (CLI, HTTP, WebSocket) shares one
+//! path and one set of limits.
 
 use crate::audio::wav::{AudioClip, PcmFormat};
 use crate::plan::ego::EgoState;
