@@ -3,7 +3,9 @@
 //! the user stops talking only the audio tail, the closing text and generation remain.
 //!
 //! 1. **Prefix** — system prompt, latest camera frame and the template text up to and including
-//!    `<|audio_bos|>`, prefilled into the session's [`KvCache`] as soon as a frame arrives.
+//!    `<|audio_bos|>`, prefilled into the session's [`KvCache`] as soon as a frame arrives. Its host
+//!    work ([`PreparedPrefix`]: the frame decoded and resized, the text tokenized) is done before the
+//!    step reaches the model's thread when the server drives the session.
 //! 2. **Audio** — every completed `2·n_window`-frame chunk (`StreamingAudioEncoder`) is pooled,
 //!    projected and appended at its TMRoPE positions: audio after the image gets consecutive positions
 //!    from the one after the prefix, whatever the clip's length, so they are known in advance.
