@@ -1,7 +1,8 @@
 """transformers' side of scripts/bench-peers.sh: one plan request on a thinker-only checkpoint, timed.
 
     python benches/peers/transformers_peer.py --model DIR --image I --audio A --dump F \
-        --warmup-image I2 --warmup-audio A2 [--new-tokens 32] [--threads 2] --out result.json
+        --warmup-image I2 --warmup-audio A2 [--new-tokens 32] [--threads 2] --out result.json \
+        [--text-dump G --text-new-tokens 64 --text-out text.json]
 
 The request is the one echovla serves for POST /v1/plan (training/prompt.py's driving prompt, image then
 audio then text). transformers' own processors build its inputs (the preprocessing time, checked against
@@ -11,7 +12,10 @@ A warm-up request on other media of the same sizes runs first (as echovla's serv
 - preprocess_ms: image and WAV read, Qwen2VLImageProcessor, WhisperFeatureExtractor, templating;
 - encoders_prefill_ms: generate() called until its first token (audio + vision towers, decoder prefill);
 - ttft_ms: both; decode_tok_s: (N - 1) tokens after the first over their time, greedy, EOS ignored;
-- peak_rss_bytes: VmHWM of this process (torch and the weights included), read at the end.
+- peak_rss_bytes: VmHWM of this process (torch and the weights included), read after the plan request.
+With --text-dump (`echovla generate --dump G`: a text prompt), the same model then decodes from G's
+input_ids alone, as llama.cpp and echovla do in the decode table: --text-new-tokens greedy tokens after
+a warm-up, decode_tok_s counted the same way, the prompt logits checked against G's.
 Checks (printed, and in the JSON): identical ids, pixels within one 8-bit step, mel features and the
 last prompt position's logits against echovla's dump; how many greedy tokens agree is reported (random
 weights have near-ties, so f32 rounding may part the two paths).
@@ -108,6 +112,27 @@ def generate(model, kwargs, new_tokens):
     return out, t0, token_times
 
 
+def text_decode(model, dump_path, new_tokens):
+    """Decode from a text prompt's ids (the thinker without media), after a warm-up of 2 tokens."""
+    ref = load_file(dump_path)
+    kwargs = {"input_ids": ref["input_ids"][None].long(),
+              "attention_mask": torch.ones((1, ref["input_ids"].shape[0]), dtype=torch.long)}
+    generate(model, kwargs, 2)
+    out, t_generate, token_times = generate(model, kwargs, new_tokens)
+    want = ref["logits"][-1].double()
+    tokens = out.sequences[0, kwargs["input_ids"].shape[1]:].tolist()
+    rust_tokens = ref["generated_ids"].tolist()
+    return {
+        "prompt_tokens": int(kwargs["input_ids"].shape[1]),
+        "new_tokens": len(tokens),
+        "prefill_ms": (token_times[0] - t_generate) * 1e3,
+        "decode_tok_s": (len(token_times) - 1) / (token_times[-1] - token_times[0]),
+        "prompt_logits_rel_l2": ((out.logits[0][0].double() - want).norm() / want.norm()).item(),
+        "tokens_equal_prefix": next((i for i, (a, b) in enumerate(zip(tokens, rust_tokens)) if a != b),
+                                    min(len(tokens), len(rust_tokens))),
+    }
+
+
 def vm_hwm_bytes():
     with open("/proc/self/status") as f:
         for line in f:
@@ -127,6 +152,9 @@ def main():
     ap.add_argument("--new-tokens", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--text-dump", help="echovla generate --dump of a text prompt (decode table)")
+    ap.add_argument("--text-new-tokens", type=int, default=64)
+    ap.add_argument("--text-out")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -188,6 +216,9 @@ def main():
     if not all(checks.values()):
         print(f"transformers: some checks failed (|Δpixels| {px:.2e}, |Δmel| {mel:.2e}, logits rel L2 "
               f"{dlogits:.2e}, tokens equal for the first {result['tokens_equal_prefix']})", file=sys.stderr)
+    if args.text_dump:
+        with open(args.text_out, "w") as f:
+            json.dump(text_decode(model, args.text_dump, args.text_new_tokens), f, indent=1)
 
 
 if __name__ == "__main__":
