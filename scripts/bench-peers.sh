@@ -17,6 +17,7 @@
 #                                    made the first time, ~3 GB under $PEERS_DATA)
 # Environment: PEERS_DATA (target/peers), THREADS (2), NEW_TOKENS (32, plan request),
 #   DECODE_TOKENS (64, decode table), PEERS_ONLY (plan | decode: one part), PEERS_PORT (18765),
+#   PEERS_LOADGEN (1: then scripts/bench-serving.sh on the same checkpoint, loadgen's summaries),
 #   TRANSFORMERS_PY, LLAMA_PY (the venvs' pythons), LLAMA_SRC (the llama-cpp-python sdist, unpacked),
 #   CONVERT_PYTHONPATH (extra modules for convert_hf_to_gguf.py), IMAGE, AUDIO (the inputs).
 # Needs curl and jq. On a machine that trains or builds at the same time the figures are not
@@ -163,3 +164,7 @@ rm -f "$D"/echovla-plan.json "$D"/transformers*.json "$D"/echovla-decode-*.json 
 [ "${PEERS_ONLY:-plan}" = decode ] || plan_part
 [ "${PEERS_ONLY:-decode}" = plan ] || decode_part
 python3 benches/peers/table.py "$D" | tee "$D/table.md"
+if [ "${PEERS_LOADGEN:-0}" = 1 ]; then
+  say "loadgen at concurrency 1, 4, 8, 16 on the same thinker (scripts/bench-serving.sh)"
+  scripts/bench-serving.sh "$D/thinker" $((PORT + 1)) | tee "$D/serving.md"
+fi

@@ -30,7 +30,7 @@ import time
 import soundfile as sf
 import torch
 from PIL import Image
-from safetensors.torch import load_file
+from safetensors import safe_open
 from transformers import (AutoTokenizer, Qwen2_5OmniProcessor, Qwen2_5OmniThinkerConfig,
                           Qwen2_5OmniThinkerForConditionalGeneration, Qwen2VLImageProcessor, Qwen2VLVideoProcessor,
                           WhisperFeatureExtractor)
@@ -114,12 +114,12 @@ def generate(model, kwargs, new_tokens):
 
 def text_decode(model, dump_path, new_tokens):
     """Decode from a text prompt's ids (the thinker without media), after a warm-up of 2 tokens."""
-    ref = load_file(dump_path)
+    ref = load_dump(dump_path)
     kwargs = {"input_ids": ref["input_ids"][None].long(),
               "attention_mask": torch.ones((1, ref["input_ids"].shape[0]), dtype=torch.long)}
     generate(model, kwargs, 2)
     out, t_generate, token_times = generate(model, kwargs, new_tokens)
-    want = ref["logits"][-1].double()
+    want = ref["last_logits"].double()
     tokens = out.sequences[0, kwargs["input_ids"].shape[1]:].tolist()
     rust_tokens = ref["generated_ids"].tolist()
     return {
@@ -131,6 +131,15 @@ def text_decode(model, dump_path, new_tokens):
         "tokens_equal_prefix": next((i for i, (a, b) in enumerate(zip(tokens, rust_tokens)) if a != b),
                                     min(len(tokens), len(rust_tokens))),
     }
+
+
+def load_dump(path):
+    """A dump's tensors, of its logits only the last prompt position's: the whole [L, 151936] matrix
+    (272 MB for the plan prompt) would count in this process's peak RSS."""
+    with safe_open(path, "pt") as f:
+        out = {k: f.get_tensor(k) for k in f.keys() if k != "logits"}
+        out["last_logits"] = f.get_slice("logits")[-1:][0]
+    return out
 
 
 def vm_hwm_bytes():
@@ -166,7 +175,7 @@ def main():
     warm = build_inputs(proc, args.warmup_image, args.warmup_audio)
     generate(model, model_kwargs(warm["ids"], warm["pixel_values"], warm["grid"], warm["features"]), 2)
 
-    rust = load_file(args.dump)
+    rust = load_dump(args.dump)
     t_request = time.perf_counter()
     mine = build_inputs(proc, args.image, args.audio)
     preprocess_ms = (time.perf_counter() - t_request) * 1e3
@@ -182,8 +191,8 @@ def main():
         mine["pixel_values"], rust["pixel_values"]) else float("inf")
     mel = (mine["features"] - rust["input_features"]).abs().max().item() if same_shape(
         mine["features"], rust["input_features"]) else float("inf")
-    logits = out.logits[0][0].double()  # f64: the random model's logits are large
-    ref = rust["logits"][-1].double()
+    logits = out.logits[0][0].double()
+    ref = rust["last_logits"].double()
     dlogits = ((logits - ref).norm() / ref.norm()).item()
     rust_tokens = rust["generated_ids"].tolist()
     checks = {
