@@ -52,6 +52,9 @@ def machine(d):
 
 def plan_table(d):
     tf, ev = load(d, "transformers.json"), load(d, "echovla-plan.json")
+    if tf is None and ev is None:
+        print("\nPlan request: not run (PEERS_ONLY=decode).")
+        return
     et = get(ev, "timings")
     ev_enc = None if et is None else (et["audio_encoder_ms"] + et["vision_encoder_ms"] + et["prefill_ms"]) / 1e3
     tf_enc = None if tf is None else tf["encoders_prefill_ms"] / 1e3
@@ -90,6 +93,9 @@ def decode_table(d):
             ("q4k", "q4_k", "Q4_K (pure)", "q4k", "≥ 5× transformers, ≥ llama.cpp"),
             ("q4k", "q4_k_m", "Q4_K_M (mix)", "q4k", "")]
     any_llama = next((v for v in llama.values() if v), None)
+    if any_llama is None and not any(ev.values()):
+        print("\nDecode: not run (PEERS_ONLY=plan).")
+        return
     prompt = get(any_llama, "prompt_tokens") or get(tf, "prompt_tokens")
     new = get(any_llama, "new_tokens") or get(tf, "new_tokens")
     print(f"\nDecode on the mid decoder (12 × 1024, vocab 151 936; text prompt of {prompt} tokens, {new} "
