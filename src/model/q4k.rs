@@ -212,8 +212,8 @@ fn row_dot_portable(w: &Q4KRows, j: usize, x: &Q8KRows, r: usize) -> f32 {
         .zip(x.row(r))
         .map(|(wb, xb)| {
             let (mut scaled, mut mins) = (0i32, 0i32);
-            for s in 0..SUBS {
-                let at = PLACE[s] * SUB;
+            for (s, place) in PLACE.iter().enumerate() {
+                let at = place * SUB;
                 let dot: i32 = (0..SUB)
                     .map(|i| nibble(wb, s * SUB + i) as i32 * xb.qs[at + i] as i32)
                     .sum();
@@ -355,8 +355,8 @@ mod tests {
         let mut back = vec![0f32; 512];
         BlockQ8K::to_float(&ggml, &mut back);
         for (b, block) in x.blocks.iter().enumerate() {
-            for s in 0..SUBS {
-                let at = PLACE[s] * SUB;
+            for (s, place) in PLACE.iter().enumerate() {
+                let at = place * SUB;
                 let sub = &block.qs[at..at + SUB];
                 assert_eq!(block.sums[s], sub.iter().map(|&q| q as i16).sum::<i16>());
                 for (i, &q) in sub.iter().enumerate() {

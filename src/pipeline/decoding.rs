@@ -28,7 +28,6 @@ pub(crate) struct DecodeState {
     streamer: TextStreamer,
     text: String,
     first_token_at: Option<Instant>,
-    decode_start: Instant,
 }
 
 impl DecodeState {
@@ -58,7 +57,6 @@ impl DecodeState {
             streamer: TextStreamer::new(),
             text: String::new(),
             first_token_at: None,
-            decode_start: Instant::now(),
         })
     }
 
@@ -138,7 +136,11 @@ impl DecodeState {
             .first_token_at
             .map(|t| (t - start).as_secs_f64() * 1e3)
             .unwrap_or(0.0);
-        let decode_s = self.decode_start.elapsed().as_secs_f64();
+        // From the first token on: a sequence of the batching engine is made before its prefill
+        // chunks run, so the time since it was made would count the prefill as decoding.
+        let decode_s = self
+            .first_token_at
+            .map_or(0.0, |t| t.elapsed().as_secs_f64());
         timings.decode_tokens_per_s = if n > 1 && decode_s > 0.0 {
             (n - 1) as f64 / decode_s
         } else {
