@@ -7,12 +7,11 @@ mod server_support;
 use std::io::Cursor;
 use std::time::{Duration, Instant};
 
-use base64::Engine as _;
 use echovla::engine::PipelineBackend;
 use echovla::pipeline::Pipeline;
 use echovla::server::{Limits, ServerConfig};
 use serde_json::{json, Value};
-use server_support::{metric, wait_metric, wav_bytes, Spec, TestServer};
+use server_support::{b64, metric, wait_metric, wav_bytes, Spec, TestServer};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -48,10 +47,6 @@ async fn post(server: &TestServer, path: &str, body: &Value) -> (u16, Value, Dur
 
 fn message(body: &Value) -> &str {
     body["error"]["message"].as_str().unwrap_or_default()
-}
-
-fn b64(bytes: &[u8]) -> String {
-    base64::engine::general_purpose::STANDARD.encode(bytes)
 }
 
 fn png(width: u32, height: u32) -> Vec<u8> {

@@ -8,26 +8,28 @@ mod ws_support;
 use std::sync::Arc;
 use std::time::Duration;
 
-use base64::Engine as _;
+use echovla::engine::metrics::{Outcome, JOBS};
 use echovla::engine::WORKER_THREAD_NAME;
+use echovla::pipeline::Preprocessor;
 use echovla::server::ServerConfig;
 use serde_json::json;
-use server_support::{checked_json, jpeg_bytes, wav_bytes, Spec, TestServer};
+use server_support::{b64, checked_json, jpeg_bytes, metric, wav_bytes, Spec, TestServer};
 use ws_support::{fixture, Client, WsSpec, IMAGE, SPEECH};
 
-fn b64(bytes: &[u8]) -> String {
-    base64::engine::general_purpose::STANDARD.encode(bytes)
+/// The preprocessor the tiny server's engine publishes (its record of threads starts empty).
+fn preprocessor(server: &TestServer) -> Arc<Preprocessor> {
+    server
+        .engine
+        .preprocessor()
+        .expect("a ready engine admits work")
+        .expect("the pipeline backend publishes its preprocessor")
 }
 
 #[tokio::test]
 async fn media_requests_are_prepared_before_the_model_thread() {
     let spec = Spec::load();
     let server = TestServer::tiny(ServerConfig::default()).await;
-    let pre = server
-        .engine
-        .preprocessor()
-        .expect("a ready engine admits work")
-        .expect("the pipeline backend publishes its preprocessor");
+    let pre = preprocessor(&server);
     assert!(pre.threads().is_empty(), "{:?}", pre.threads());
     let client = reqwest::Client::new();
     let jpeg = jpeg_bytes(320, 240);
@@ -112,10 +114,9 @@ async fn a_prompt_over_the_context_is_refused_in_validation() {
     );
     // Refused before the queue: the engine never saw a job.
     let metrics = server.metrics().await;
-    let jobs: f64 = metrics
-        .lines()
-        .filter(|l| l.starts_with("echovla_jobs_total{"))
-        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+    let jobs: f64 = Outcome::ALL
+        .iter()
+        .map(|o| metric(&metrics, &format!("{JOBS}{{outcome=\"{}\"}}", o.as_str())))
         .sum();
     assert_eq!(jobs, 0.0, "{metrics}");
     server.stop().await;
@@ -124,11 +125,7 @@ async fn a_prompt_over_the_context_is_refused_in_validation() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_session_prefix_is_prepared_before_the_model_thread() {
     let server = TestServer::tiny(ServerConfig::default()).await;
-    let pre = server
-        .engine
-        .preprocessor()
-        .expect("a ready engine admits work")
-        .expect("the pipeline backend publishes its preprocessor");
+    let pre = preprocessor(&server);
     let (mut c, _) = Client::open(&server.base, Arc::new(WsSpec::load())).await;
     c.frame(fixture(IMAGE), 0.0).await;
     let start = json!({"audio_format": "wav", "options": {"max_new_tokens": 4}});

@@ -17,7 +17,7 @@ use echovla::server::{ApiKey, Limits, ServerConfig};
 use reqwest::multipart::Form;
 use serde_json::{json, Value};
 use server_support::{
-    checked_json, load_tiny_omni, metric, scripted, wait_metric, wav_bytes, Spec, TestServer,
+    b64, checked_json, load_tiny_omni, metric, scripted, wait_metric, wav_bytes, Spec, TestServer,
 };
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use ws_support::{fixture, Client, Ended, WsSpec, IMAGE, SHORT};
@@ -28,8 +28,6 @@ fn message(body: &Value) -> &str {
 
 #[tokio::test]
 async fn a_plan_needs_a_command_and_speech_needs_a_camera() {
-    use base64::Engine as _;
-    let b64 = |b: &[u8]| base64::engine::general_purpose::STANDARD.encode(b);
     let spec = Spec::load();
     let server = TestServer::start(ServerConfig::default(), scripted(2, Duration::ZERO)).await;
     server.wait_ready().await;
@@ -356,8 +354,6 @@ async fn clients_gone_mid_stream_under_overload_are_cancelled_and_nothing_else_i
 /// served limit is now the one the pipeline applies, in both directions.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_served_audio_limit_is_the_one_the_model_thread_applies() {
-    use base64::Engine as _;
-    let b64 = |b: &[u8]| base64::engine::general_purpose::STANDARD.encode(b);
     let config = ServerConfig {
         limits: Limits {
             max_audio_s: 300.0,
@@ -484,8 +480,6 @@ async fn the_checkpoint_directory_vanishing_after_load_harms_no_request() {
     }
     // Every tower and every request path: text plan, speech + camera plan, streamed plan, chat
     // with an image, the model list, a WebSocket session.
-    use base64::Engine as _;
-    let b64 = |b: &[u8]| base64::engine::general_purpose::STANDARD.encode(b);
     let spec = Spec::load();
     let client = reqwest::Client::new();
     let plans = [

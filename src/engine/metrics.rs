@@ -88,7 +88,7 @@ pub enum Outcome {
 }
 
 impl Outcome {
-    const ALL: [Outcome; 5] = [
+    pub const ALL: [Outcome; 5] = [
         Outcome::Ok,
         Outcome::ClientError,
         Outcome::ServerError,
@@ -96,7 +96,8 @@ impl Outcome {
         Outcome::Panicked,
     ];
 
-    fn as_str(self) -> &'static str {
+    /// The `outcome` label's value.
+    pub fn as_str(self) -> &'static str {
         match self {
             Outcome::Ok => "ok",
             Outcome::ClientError => "client_error",

@@ -283,17 +283,8 @@ unsafe fn dot_avx512(w: &[WeightBlock], x: &[ActivationBlock]) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::q8::tests::values;
     use candle_core::quantized::k_quants::BlockQ8K;
-
-    fn values(n: usize, seed: u32) -> Vec<f32> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0
-            })
-            .collect()
-    }
 
     #[test]
     fn unpacked_blocks_give_candles_values() {

@@ -153,10 +153,11 @@ unsafe fn dot_blocks_avx512(wq: &[i8], ws: &[f32], xq: &[i8], xs: &[f32]) -> f32
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn values(n: usize, seed: u32) -> Vec<f32> {
+    /// Deterministic values in [-1, 1) (a linear congruential generator), shared by the kernel tests.
+    pub(crate) fn values(n: usize, seed: u32) -> Vec<f32> {
         let mut s = seed;
         (0..n)
             .map(|_| {

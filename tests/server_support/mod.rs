@@ -117,6 +117,12 @@ impl TestServer {
     }
 }
 
+/// Base64 (standard alphabet) of media bytes, as the JSON requests carry them.
+pub fn b64(bytes: &[u8]) -> String {
+    use base64::Engine as _;
+    base64::engine::general_purpose::STANDARD.encode(bytes)
+}
+
 /// The value of one series line (`name{labels}`) in Prometheus text; NaN when absent.
 pub fn metric(text: &str, series: &str) -> f64 {
     echovla::server::metrics::series_value(text, series).unwrap_or(f64::NAN)
