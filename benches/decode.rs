@@ -32,6 +32,35 @@ fn gemv(c: &mut Criterion) {
     group.finish();
 }
 
+/// `model::gemm` (every f32 product on AVX-512) at the row counts of a decode step, a batched step
+/// of eight and a prefill chunk, against candle's matmul; GFLOP/s = 2·rows·k·n / time.
+fn gemm_rows(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("gemm_rows");
+    group.sample_size(10);
+    let only: Option<usize> = std::env::var("GEMM_ROWS").ok().and_then(|v| v.parse().ok());
+    for (k, n) in [(1024, 2816), (2816, 1024), (1024, 151_936)] {
+        let w = Tensor::randn(0f32, 0.02, (n, k), &dev).expect("weights");
+        let candle = candle_nn::Linear::new(w, None);
+        let ours = Linear::new(candle.clone());
+        for rows in [1usize, 8, 64, 128, 472] {
+            if only.is_some_and(|o| o != rows) || (n > 100_000 && rows > 8) {
+                continue;
+            }
+            let x = Tensor::randn(0f32, 1.0, (1, rows, k), &dev).expect("input");
+            group.bench_function(format!("ours {rows}x{k}x{n}"), |b| {
+                b.iter(|| ours.forward(&x).expect("gemm"))
+            });
+            if rows > 8 {
+                group.bench_function(format!("candle {rows}x{k}x{n}"), |b| {
+                    b.iter(|| candle.forward(&x).expect("matmul"))
+                });
+            }
+        }
+    }
+    group.finish();
+}
+
 fn decode_step(c: &mut Criterion) {
     let dev = Device::Cpu;
     let config = ModelConfig::from_json_str(
@@ -48,7 +77,15 @@ fn decode_step(c: &mut Criterion) {
     group.sample_size(10);
     let mut float_logits: Option<Tensor> = None;
     // f32, then `--quant q8_0` and `q4k` (the same random weights, quantized as they are built).
+    // `DECODE_QUANT=f32|q8_0|q4k` builds only that model (for a profile of one).
+    let only = std::env::var("DECODE_QUANT").ok();
     for quant in [None, Some(Quant::Q8_0), Some(Quant::Q4K)] {
+        if only
+            .as_deref()
+            .is_some_and(|o| o != quant.map_or("f32", Quant::name))
+        {
+            continue;
+        }
         let vb = RandomBackend::var_builder(7, DType::F32, &dev);
         let model = TextModel::with_quant(&config.thinker.text_config, vb.pp("thinker"), quant)
             .expect("model");
@@ -87,9 +124,31 @@ fn decode_step(c: &mut Criterion) {
             None => "f32 candle matmul",
         };
         group.bench_function(name, |b| b.iter(|| step(&mut cache)));
+        // A batched step of 8 sequences (the engine's default batch), each after its own prompt.
+        if quant.is_none() || std::env::var("DECODE_BATCH_ALL").is_ok() {
+            let mut caches: Vec<_> = (0..8).map(|_| cache.clone()).collect();
+            let next8 = model.embed(&[4242; 8]).expect("embed");
+            let positions = Positions3 {
+                t: vec![256; 8],
+                h: vec![256; 8],
+                w: vec![256; 8],
+            };
+            group.bench_function(format!("{name} batch of 8"), |b| {
+                b.iter(|| {
+                    let mut refs: Vec<_> = caches.iter_mut().collect();
+                    let h = model
+                        .forward_segments(&next8, &positions, &mut refs, &[1; 8])
+                        .expect("batched step");
+                    for c in caches.iter_mut() {
+                        c.truncate(256);
+                    }
+                    model.logits(&h).expect("logits")
+                })
+            });
+        }
     }
     group.finish();
 }
 
-criterion_group!(benches, gemv, decode_step);
+criterion_group!(benches, gemv, gemm_rows, decode_step);
 criterion_main!(benches);

@@ -26,10 +26,15 @@ fn the_decode_rate_does_not_count_the_wait_before_the_prefill() {
     // What a busy engine does to an admitted sequence before it gets its turn.
     let wait = Duration::from_millis(600);
     std::thread::sleep(wait);
-    while !p.prefill_step(&mut seq).expect("a prefill chunk") {}
+    while p
+        .step(&mut [], Some(&mut seq), 0)
+        .expect("a prefill chunk")
+        .prefill_done
+        != Some(true)
+    {}
     let reason = loop {
-        let step = p.decode_step(&mut [&mut seq]).expect("a decode step");
-        if let Some(reason) = step[0].as_ref().expect("a token").finish {
+        let step = p.step(&mut [&mut seq], None, 0).expect("a decode step");
+        if let Some(reason) = step.tokens[0].as_ref().expect("a token").finish {
             break reason;
         }
     };

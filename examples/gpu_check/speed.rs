@@ -281,15 +281,15 @@ fn batched_decode(p: &Pipeline, batch: usize, steps: usize) -> Result<(f64, usiz
     let mut seqs = Vec::with_capacity(batch);
     for _ in 0..batch {
         let mut s = p.start_sequence(&request).map_err(err)?;
-        while !p.prefill_step(&mut s).map_err(err)? {}
+        while p.step(&mut [], Some(&mut s), 0).map_err(err)?.prefill_done != Some(true) {}
         seqs.push(s);
     }
     let mut refs: Vec<&mut echovla::pipeline::Sequence> = seqs.iter_mut().collect();
-    p.decode_step(&mut refs).map_err(err)?;
+    p.step(&mut refs, None, 0).map_err(err)?;
     echovla::device::synchronize(&p.device).map_err(err)?;
     let t = Instant::now();
     for _ in 0..steps {
-        for r in p.decode_step(&mut refs).map_err(err)? {
+        for r in p.step(&mut refs, None, 0).map_err(err)?.tokens {
             r.map_err(err)?;
         }
     }

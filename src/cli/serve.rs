@@ -38,6 +38,11 @@ pub struct ServeArgs {
     /// max_new_tokens; a request that does not fit waits. Default: no cap.
     #[arg(long)]
     pub kv_cache_mb: Option<usize>,
+    /// Prompt tokens a step prefills beside the streams it decodes (alone, a prompt goes through
+    /// 512 at a time): more gets a new request its first token sooner, fewer keeps the running
+    /// streams' inter-token latency down.
+    #[arg(long, default_value_t = 32)]
+    pub prefill_chunk_tokens: usize,
     /// Memory (MiB) for the KV of prompt prefixes shared by requests (system prompt, a camera
     /// frame sent again), evicted least recently used first; 0 turns the prefix cache off.
     #[arg(long, default_value_t = 256)]
@@ -129,6 +134,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             queue_capacity: args.queue_capacity.max(1),
             max_batch_size: args.max_batch_size.max(1),
             kv_cache_bytes: args.kv_cache_mb.map(|mb| mb.saturating_mul(1 << 20)),
+            prefill_chunk_tokens: args.prefill_chunk_tokens.max(1),
             ..EngineConfig::default()
         },
         drain_timeout: seconds("--drain-timeout-s", args.drain_timeout_s)?,

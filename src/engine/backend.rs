@@ -71,6 +71,14 @@ pub struct StepToken {
     pub finish: Option<FinishReason>,
 }
 
+/// What a step did: a token per decoded sequence (in the order asked), and for the prefilled
+/// sequence whether its prompt is all cached now.
+#[derive(Debug)]
+pub struct StepResult {
+    pub tokens: Vec<Result<StepToken, PipelineError>>,
+    pub prefilled: Option<Result<bool, PipelineError>>,
+}
+
 /// The sequences a batching backend holds for the scheduler, by id.
 pub trait Batcher {
     /// Starts a prepared task as a sequence (its media through the encoders; no decoder work yet).
@@ -79,15 +87,15 @@ pub trait Batcher {
     /// KV-cache bytes the sequence may come to hold (its prompt and all its new tokens).
     fn kv_bytes(&self, id: SequenceId) -> usize;
 
-    /// Prefills the next chunk of the sequence's prompt; whether it is all cached now.
-    fn prefill(&mut self, id: SequenceId) -> Result<bool, PipelineError>;
-
-    /// One token for each of `ids` (all prefilled), in one batched forward. The outer error fails
-    /// the whole step; an inner one only its sequence.
-    fn decode(
+    /// One step in one batched forward: a token for each of `decode` (all prefilled) and the next
+    /// chunk of `prefill`'s prompt beside them (`chunk_tokens` of it while others decode). The
+    /// outer error fails the whole step; an inner one only its sequence.
+    fn step(
         &mut self,
-        ids: &[SequenceId],
-    ) -> Result<Vec<Result<StepToken, PipelineError>>, PipelineError>;
+        decode: &[SequenceId],
+        prefill: Option<SequenceId>,
+        chunk_tokens: usize,
+    ) -> Result<StepResult, PipelineError>;
 
     /// Removes a sequence and returns its completion (with the text its streamer still held).
     fn finish(

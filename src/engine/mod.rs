@@ -52,6 +52,10 @@ pub struct EngineConfig {
     /// KV-cache memory the running sequences may reserve together (each its prompt plus
     /// `max_new_tokens`); a sequence that does not fit waits for others to finish. `None`: no cap.
     pub kv_cache_bytes: Option<usize>,
+    /// Prompt tokens a step prefills beside the sequences it decodes (a prompt alone goes
+    /// through in chunks of 512): more gets a new request its first token sooner, fewer keeps the
+    /// running streams' inter-token latency down (benches/RESULTS.md).
+    pub prefill_chunk_tokens: usize,
 }
 
 impl Default for EngineConfig {
@@ -61,6 +65,7 @@ impl Default for EngineConfig {
             request_limits: None,
             max_batch_size: 8,
             kv_cache_bytes: None,
+            prefill_chunk_tokens: 32,
         }
     }
 }

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::ops::ControlFlow;
 use std::sync::Arc;
 
-use super::backend::{Backend, Batcher, SequenceId, StepToken};
+use super::backend::{Backend, Batcher, SequenceId, StepResult, StepToken};
 use super::task::{Completion, Task};
 use crate::generate::FinishReason;
 use crate::pipeline::session::{SessionJob, StepReport};
@@ -114,34 +114,32 @@ impl Batcher for PipelineBackend {
             .map_or(0, |s| s.max_tokens() * self.pipeline.kv_bytes_per_token())
     }
 
-    fn prefill(&mut self, id: SequenceId) -> Result<bool, PipelineError> {
-        let pipeline = &self.pipeline;
-        let seq = self
-            .sequences
-            .get_mut(&id)
-            .ok_or_else(|| PipelineError::InvalidRequest(format!("no sequence {id}")))?;
-        pipeline.prefill_step(seq)
-    }
-
-    fn decode(
+    fn step(
         &mut self,
-        ids: &[SequenceId],
-    ) -> Result<Vec<Result<StepToken, PipelineError>>, PipelineError> {
+        decode: &[SequenceId],
+        prefill: Option<SequenceId>,
+        chunk_tokens: usize,
+    ) -> Result<StepResult, PipelineError> {
         // Take the sequences out for the step: the pipeline needs them all mutably at once.
-        let mut taken: Vec<(SequenceId, Sequence)> = Vec::with_capacity(ids.len());
-        for &id in ids {
+        let mut taken: Vec<(SequenceId, Sequence)> = Vec::with_capacity(decode.len());
+        for &id in decode {
             if let Some(seq) = self.sequences.remove(&id) {
                 taken.push((id, seq));
             }
         }
+        let mut prefilling = prefill.and_then(|id| self.sequences.remove(&id).map(|s| (id, s)));
         let mut refs: Vec<&mut Sequence> = taken.iter_mut().map(|(_, s)| s).collect();
-        let result = self.pipeline.decode_step(&mut refs);
+        let result =
+            self.pipeline
+                .step(&mut refs, prefilling.as_mut().map(|(_, s)| s), chunk_tokens);
         let present: Vec<SequenceId> = taken.iter().map(|(id, _)| *id).collect();
         self.sequences.extend(taken);
-        let steps = result?;
+        let prefill_present = prefilling.is_some();
+        self.sequences.extend(prefilling);
+        let outcome = result?;
         let mut by_id: HashMap<SequenceId, Result<StepToken, PipelineError>> = present
             .into_iter()
-            .zip(steps)
+            .zip(outcome.tokens)
             .map(|(id, r)| {
                 (
                     id,
@@ -152,14 +150,16 @@ impl Batcher for PipelineBackend {
                 )
             })
             .collect();
-        Ok(ids
+        let missing = |id: SequenceId| PipelineError::InvalidRequest(format!("no sequence {id}"));
+        let tokens = decode
             .iter()
-            .map(|id| {
-                by_id.remove(id).unwrap_or_else(|| {
-                    Err(PipelineError::InvalidRequest(format!("no sequence {id}")))
-                })
-            })
-            .collect())
+            .map(|&id| by_id.remove(&id).unwrap_or_else(|| Err(missing(id))))
+            .collect();
+        let prefilled = prefill.map(|id| match (prefill_present, outcome.prefill_done) {
+            (false, _) => Err(missing(id)),
+            (true, done) => Ok(done.unwrap_or(true)),
+        });
+        Ok(StepResult { tokens, prefilled })
     }
 
     fn finish(

@@ -1,15 +1,16 @@
 //! Continuous batching on the worker thread (as TGI's and vLLM's schedulers, at CPU scale): requests
 //! join and leave between steps. Each iteration admits what the queue holds (up to
-//! `max_batch_size` sequences and the KV budget), prefills one chunk of the oldest sequence still
-//! in its prefill — so a new request stalls the running streams by at most one chunk — then decodes
-//! one token for every prefilled sequence in a single batched forward. Cancellation, deadlines and
+//! `max_batch_size` sequences and the KV budget), then runs one step: a token for every prefilled
+//! sequence and, in the same forward (chunked prefill beside decoding, as vLLM's), the next prompt
+//! chunk of the oldest sequence still in its prefill — so a new request stalls the running streams
+//! by one chunk's share of a step, not a pass of its own over the weights. Cancellation, deadlines and
 //! stop rules are checked per sequence at every step; a session step (WebSocket) runs whole between
 //! two iterations.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Instant;
 
-use super::backend::{Backend, Batcher, SequenceId, StepToken};
+use super::backend::{Backend, Batcher, SequenceId, StepResult, StepToken};
 use super::error::EngineError;
 use super::task::{Event, Job, Task};
 use super::worker::{cancelled, finish, panic_message, run_job, Output};
@@ -64,13 +65,7 @@ pub(super) fn run<B: Backend>(shared: &Shared, backend: &mut B, config: &EngineC
         admit(&mut running, &mut waiting, kv_budget);
         stop_cancelled(shared, backend, &mut running);
         stop_cancelled(shared, backend, &mut waiting);
-        if let Some(pos) = running.iter().position(|r| !r.prefilled) {
-            if let Err(e) = prefill(backend, &mut running[pos]) {
-                let r = running.remove(pos);
-                end(shared, backend, r, Err(e));
-            }
-        }
-        decode(shared, backend, &mut running);
+        step(shared, backend, &mut running, config.prefill_chunk_tokens);
     }
 }
 
@@ -149,32 +144,35 @@ fn stop_cancelled<B: Backend>(shared: &Shared, backend: &mut B, set: &mut Vec<Ru
     }
 }
 
-/// One prefill chunk of `r`.
-fn prefill<B: Backend>(backend: &mut B, r: &mut Running) -> Result<(), EngineError> {
-    let batcher = batcher(backend)?;
-    r.prefilled = guarded(|| batcher.prefill(r.id))?;
-    Ok(())
-}
-
-/// One batched decode step over every prefilled sequence.
-fn decode<B: Backend>(shared: &Shared, backend: &mut B, running: &mut Vec<Running>) {
+/// One step: a token for every prefilled sequence, a prompt chunk of the oldest other one.
+fn step<B: Backend>(
+    shared: &Shared,
+    backend: &mut B,
+    running: &mut Vec<Running>,
+    chunk_tokens: usize,
+) {
     let ids: Vec<SequenceId> = running
         .iter()
         .filter(|r| r.prefilled)
         .map(|r| r.id)
         .collect();
-    if ids.is_empty() {
+    let prefill = running.iter().find(|r| !r.prefilled).map(|r| r.id);
+    if ids.is_empty() && prefill.is_none() {
         return;
     }
-    shared.metrics.decode_batch.record(ids.len() as f64);
-    let steps = match batcher(backend).and_then(|batcher| guarded(|| batcher.decode(&ids))) {
-        Ok(steps) => steps,
+    if !ids.is_empty() {
+        shared.metrics.decode_batch.record(ids.len() as f64);
+    }
+    let result =
+        batcher(backend).and_then(|batcher| guarded(|| batcher.step(&ids, prefill, chunk_tokens)));
+    let StepResult { tokens, prefilled } = match result {
+        Ok(outcome) => outcome,
         Err(e) => {
             // The batched forward failed (or panicked): every sequence in it fails.
             let message = e.to_string();
-            let (failed, kept): (Vec<Running>, Vec<Running>) = std::mem::take(running)
-                .into_iter()
-                .partition(|r| ids.contains(&r.id));
+            let in_step = |r: &Running| ids.contains(&r.id) || Some(r.id) == prefill;
+            let (failed, kept): (Vec<Running>, Vec<Running>) =
+                std::mem::take(running).into_iter().partition(in_step);
             *running = kept;
             for r in failed {
                 end(shared, backend, r, Err(step_error(&e, &message)));
@@ -182,12 +180,23 @@ fn decode<B: Backend>(shared: &Shared, backend: &mut B, running: &mut Vec<Runnin
             return;
         }
     };
+    if let (Some(id), Some(done)) = (prefill, prefilled) {
+        if let Some(pos) = running.iter().position(|r| r.id == id) {
+            match done {
+                Ok(done) => running[pos].prefilled = done,
+                Err(e) => {
+                    let r = running.remove(pos);
+                    end(shared, backend, r, Err(EngineError::from(e)));
+                }
+            }
+        }
+    }
     let mut finished = Vec::new();
-    for (id, step) in ids.iter().zip(steps) {
+    for (id, token) in ids.iter().zip(tokens) {
         let Some(r) = running.iter_mut().find(|r| r.id == *id) else {
             continue;
         };
-        match step {
+        match token {
             Ok(StepToken { delta, finish }) => {
                 r.tokens += 1;
                 if !delta.is_empty() {

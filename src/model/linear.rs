@@ -1,11 +1,12 @@
-//! A linear layer whose few-row products on the CPU use a bandwidth-bound GEMV.
+//! A linear layer whose f32 products on the CPU run on this project's kernels.
 //!
 //! Decoding multiplies one hidden row by every weight matrix of the decoder and by the LM head;
 //! candle's CPU matmul reaches about 9.5 GB/s of weights for that shape where torch reaches ~25 GB/s
-//! (SPEC §15). Each output here is a dot product of a contiguous weight row with the input, spread
-//! over rayon's threads, so the loop streams the weights once at memory speed. More rows (prefill,
-//! the encoders) and every other device keep candle's matmul. With `--quant` the decoder's layers
-//! hold GGML blocks instead (`model::quant`).
+//! (SPEC §15), and its GEMM ~55 GFLOP/s for a prefill. On AVX-512 every row count goes through
+//! `model::gemm` (register-tiled dot products, the weights streamed once, batch-invariant); on other
+//! x86 CPUs up to [`GEMV_MAX_ROWS`] rows take a GEMV of per-row dot products and more keep candle's
+//! matmul, as does every other device. With `--quant` the decoder's layers hold GGML blocks instead
+//! (`model::quant`).
 
 use std::sync::Arc;
 
@@ -13,6 +14,7 @@ use candle_core::quantized::{QMatMul, QTensor};
 use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Module, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::gemm;
 use super::q4k::{self, Q4KRows, Q8KRows};
 use super::q8::{self, Q8Rows};
 use super::quant::Quant;
@@ -20,6 +22,9 @@ use super::quant::Quant;
 /// Up to this many input rows take the GEMV path (a batched decode step of the default
 /// `--max-batch-size`); each weight row is read once for all of them.
 pub const GEMV_MAX_ROWS: usize = 8;
+/// Up to this many input rows take `model::gemm` on AVX-512 (a batched decode step, a short prefill
+/// chunk); a longer prefill runs faster on candle's packed GEMM.
+pub const GEMM_MAX_ROWS: usize = 128;
 /// Outputs per parallel task: a few hundred KB of weights, enough to amortise the scheduling.
 const OUTPUTS_PER_TASK: usize = 64;
 
@@ -147,7 +152,11 @@ impl Module for Linear {
             }
         };
         let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?.max(1);
-        if !(gemv && x.dtype() == DType::F32 && rows <= GEMV_MAX_ROWS) {
+        // On AVX-512 up to GEMM_MAX_ROWS rows take `model::gemm` (batch-invariant; faster than
+        // candle's GEMM up to ~128 rows, slower beyond, benches/RESULTS.md); elsewhere only a few
+        // rows take the GEMV.
+        let ours = rows <= GEMV_MAX_ROWS || (rows <= GEMM_MAX_ROWS && gemm::available());
+        if !(gemv && x.dtype() == DType::F32 && ours) {
             return inner.forward(x);
         }
         let y = x.contiguous()?.apply_op2_no_bwd(inner.weight(), &Gemv)?;
@@ -202,7 +211,8 @@ impl CustomOp2 for Gemv {
         if x_dims.last() != Some(&k) {
             candle_core::bail!("gemv-f32: input {:?} against weight [{n}, {k}]", x_dims)
         }
-        let out = gemv(&x[x0..x1], &w[w0..w1], n, k);
+        let (x, w) = (&x[x0..x1], &w[w0..w1]);
+        let out = gemm::matmul_t(x, w, n, k).unwrap_or_else(|| gemv(x, w, n, k));
         let mut dims = x_dims.to_vec();
         if let Some(last) = dims.last_mut() {
             *last = n;
@@ -457,7 +467,7 @@ mod tests {
     }
 
     #[test]
-    fn more_rows_and_non_f32_weights_keep_candles_matmul() -> Result<()> {
+    fn more_rows_match_candles_matmul_and_non_f32_weights_keep_it() -> Result<()> {
         let dev = Device::Cpu;
         let w = Tensor::randn(0f32, 1.0, (8, 16), &dev)?;
         let fast = Linear::new(candle_nn::Linear::new(w.clone(), None));

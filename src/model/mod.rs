@@ -4,6 +4,7 @@ pub mod attention;
 pub mod audio_encoder;
 pub mod audio_stream;
 pub mod fast_softmax;
+pub mod gemm;
 pub mod kv_cache;
 pub mod linear;
 pub mod q4k;

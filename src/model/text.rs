@@ -39,6 +39,13 @@ impl Positions3 {
         self.t.is_empty()
     }
 
+    /// Appends `other`'s rows.
+    pub fn extend(&mut self, other: &Positions3) {
+        self.t.extend_from_slice(&other.t);
+        self.h.extend_from_slice(&other.h);
+        self.w.extend_from_slice(&other.w);
+    }
+
     /// Rows `a..b`.
     pub fn slice(&self, a: usize, b: usize) -> Positions3 {
         Positions3 {
@@ -208,23 +215,34 @@ impl Attention {
         self.output(out, b, l, x.dtype())
     }
 
-    /// One new token for each of several sequences (`x` `[1, B, hidden]`, row i of sequence i with
-    /// cache `caches[i]`): the projections run batched, attention per sequence against its own keys.
+    /// Several sequences in one forward (`x` `[1, T, hidden]`: `lens[i]` consecutive rows of sequence
+    /// i, whose cache is `caches[i]` — one row for a decode step, a chunk for a prefill): the
+    /// projections run batched, attention per sequence against its own keys, causal within its
+    /// rows.
     fn forward_rows(
         &self,
         x: &Tensor,
         cos: &Tensor,
         sin: &Tensor,
         caches: &mut [&mut KvCache],
+        lens: &[usize],
         layer: usize,
     ) -> Result<Tensor> {
         let (b, rows, _) = x.dims3()?;
         let (q, k, v) = self.qkv(x, cos, sin)?;
         let n_rep = self.num_heads / self.num_kv_heads;
-        let mut outs = Vec::with_capacity(rows);
-        for (i, cache) in caches.iter_mut().enumerate() {
-            let (ki, vi) = cache.append(layer, &k.narrow(2, i, 1)?, &v.narrow(2, i, 1)?)?;
-            outs.push(causal_attention(&q.narrow(2, i, 1)?, &ki, &vi, n_rep)?);
+        let mut outs = Vec::with_capacity(caches.len());
+        let mut start = 0;
+        for (cache, &len) in caches.iter_mut().zip(lens) {
+            let (ki, vi) =
+                cache.append(layer, &k.narrow(2, start, len)?, &v.narrow(2, start, len)?)?;
+            outs.push(causal_attention(
+                &q.narrow(2, start, len)?,
+                &ki,
+                &vi,
+                n_rep,
+            )?);
+            start += len;
         }
         self.output(Tensor::cat(&outs, 2)?, b, rows, x.dtype())
     }
@@ -317,10 +335,12 @@ impl DecoderLayer {
         cos: &Tensor,
         sin: &Tensor,
         caches: &mut [&mut KvCache],
+        lens: &[usize],
         layer: usize,
     ) -> Result<Tensor> {
         self.around(x, |h| {
-            self.self_attn.forward_rows(h, cos, sin, caches, layer)
+            self.self_attn
+                .forward_rows(h, cos, sin, caches, lens, layer)
         })
     }
 
@@ -459,34 +479,39 @@ impl TextModel {
         self.norm.forward(&x)
     }
 
-    /// One new token for each of several sequences: `embeds` `[1, B, hidden]`, row i at
-    /// `positions` row i, appended to `caches[i]`. Returns the final-normed hidden states
-    /// `[1, B, hidden]`. The projections and MLPs run as one batched product (the weights are read
-    /// once for all B); attention runs per sequence.
-    pub fn forward_batch(
+    /// Several sequences in one forward: `embeds` `[1, T, hidden]` holds `lens[i]` consecutive
+    /// rows of sequence i (one new token for a decode step, a chunk of its prompt for a prefill),
+    /// at the matching rows of `positions`, appended to `caches[i]`. Returns the final-normed
+    /// hidden states `[1, T, hidden]`. The projections and MLPs run as one batched product (the
+    /// weights are read once for all T rows; on AVX-512, up to `linear::GEMM_MAX_ROWS` rows, each
+    /// row's result is the one it gets alone); attention runs per sequence.
+    pub fn forward_segments(
         &self,
         embeds: &Tensor,
         positions: &Positions3,
         caches: &mut [&mut KvCache],
+        lens: &[usize],
     ) -> Result<Tensor> {
         let (_, rows, _) = embeds.dims3()?;
-        if positions.len() != rows || caches.len() != rows {
+        let total: usize = lens.iter().sum();
+        if positions.len() != rows || caches.len() != lens.len() || total != rows {
             candle_core::bail!(
-                "{} positions and {} caches for {rows} rows",
+                "{} positions, {} caches and {} segments of {total} rows for {rows} rows",
                 positions.len(),
-                caches.len()
+                caches.len(),
+                lens.len(),
             )
         }
         let (cos, sin) = self.rotary.cos_sin(positions, DType::F32, &self.device)?;
-        for cache in caches.iter_mut() {
-            cache.reserve(1);
+        for (cache, &len) in caches.iter_mut().zip(lens) {
+            cache.reserve(len);
         }
         let mut x = embeds.to_dtype(DType::F32)?;
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward_rows(&x, &cos, &sin, caches, i)?;
+            x = layer.forward_rows(&x, &cos, &sin, caches, lens, i)?;
         }
-        for cache in caches.iter_mut() {
-            cache.commit(1);
+        for (cache, &len) in caches.iter_mut().zip(lens) {
+            cache.commit(len);
         }
         self.norm.forward(&x)
     }

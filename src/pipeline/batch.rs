@@ -2,11 +2,11 @@
 //! placeholders, TMRoPE already done off this thread) becomes a [`Sequence`] — its prompt through the
 //! encoders and its own KV cache — that the engine prefills a chunk at a time and then decodes one
 //! token per step together with every other running sequence, in one batched decoder forward
-//! ([`Pipeline::decode_step`]).
+//! ([`Pipeline::step`]), beside the next prompt chunk of a sequence still in its prefill.
 
 use std::time::Instant;
 
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
 
 use super::decoding::DecodeState;
 use super::multimodal::EmbeddedPrompt;
@@ -38,6 +38,19 @@ pub struct Sequence {
     start: Instant,
     timings: Timings,
     finish: Finish,
+}
+
+/// Rows of a step with a prompt chunk beside the decoded tokens: within `model::gemm`'s tiles, where
+/// every row gets the result it gets alone (a decoded token's logits do not depend on the chunk).
+pub const STEP_ROWS: usize = crate::model::linear::GEMM_MAX_ROWS;
+
+/// What a step did.
+#[derive(Debug)]
+pub struct StepOutcome {
+    /// One per sequence decoded, in order.
+    pub tokens: Vec<Result<SequenceStep, PipelineError>>,
+    /// For the sequence prefilled (if one was): whether its prompt is all cached now.
+    pub prefill_done: Option<bool>,
 }
 
 /// One token of one sequence.
@@ -116,47 +129,33 @@ impl Pipeline {
         2 * c.num_hidden_layers * c.num_key_value_heads * c.head_dim() * 4
     }
 
-    /// Prefills the next chunk of `seq`'s prompt ([`PREFILL_CHUNK_TOKENS`]); whether it is done.
-    pub fn prefill_step(&self, seq: &mut Sequence) -> Result<bool, PipelineError> {
-        let l = seq.prompt_ids.len();
-        if seq.prefilled >= l {
-            return Ok(true);
-        }
-        let t = Instant::now();
-        let start = seq.prefilled;
-        let end = (start + PREFILL_CHUNK_TOKENS).min(l);
-        let hidden = self.thinker.text.forward(
-            &seq.embeds.narrow(1, start, end - start)?,
-            &seq.positions.slice(start, end),
-            &mut seq.cache,
-        )?;
-        seq.prefilled = end;
-        if end == l {
-            seq.logits = Some(self.thinker.last_logits(&hidden)?);
-            self.prefix_cache.insert(&seq.cache, &seq.cuts);
-        }
-        seq.timings.prefill_ms += t.elapsed().as_secs_f64() * 1e3;
-        Ok(end == l)
-    }
-
-    /// One token for each prefilled sequence: sampled from its logits, then fed, for every sequence
-    /// that goes on, through one batched decoder forward that leaves its next logits. A sequence's
-    /// own failure (its text cannot be decoded) is its result; a failed forward fails the step.
-    pub fn decode_step(
+    /// One step of the engine in one decoder forward: a token for each sequence of `seqs` (all
+    /// prefilled), sampled from its logits and fed, for every sequence that goes on, and the next
+    /// chunk of `prefill`'s prompt beside them: `chunk_tokens` of it (at least one; within
+    /// [`STEP_ROWS`] rows in all), or [`PREFILL_CHUNK_TOKENS`] when nothing decodes. A new request
+    /// so costs the running streams a step a little longer, not a pass of its own over the
+    /// weights.
+    /// Leaves each fed sequence's next logits, and the prefilled one's once its prompt is cached.
+    /// A sequence's own failure (its text cannot be decoded) is its result; a failed forward
+    /// fails the step.
+    pub fn step(
         &self,
         seqs: &mut [&mut Sequence],
-    ) -> Result<Vec<Result<SequenceStep, PipelineError>>, PipelineError> {
-        let mut results = Vec::with_capacity(seqs.len());
+        prefill: Option<&mut Sequence>,
+        chunk_tokens: usize,
+    ) -> Result<StepOutcome, PipelineError> {
+        let t = Instant::now();
+        let mut tokens = Vec::with_capacity(seqs.len());
         let mut fed = Vec::new();
         for (i, seq) in seqs.iter_mut().enumerate() {
             let Some(mut logits) = seq.logits.take() else {
-                results.push(Err(PipelineError::InvalidRequest(
+                tokens.push(Err(PipelineError::InvalidRequest(
                     "a sequence was stepped before its prefill finished".into(),
                 )));
                 continue;
             };
             if seq.decode.is_exhausted() {
-                results.push(Ok(SequenceStep {
+                tokens.push(Ok(SequenceStep {
                     delta: String::new(),
                     finish: Some(FinishReason::Length),
                 }));
@@ -167,21 +166,49 @@ impl Pipeline {
                     if step.finish.is_none() {
                         fed.push((i, step.token));
                     }
-                    results.push(Ok(SequenceStep {
+                    tokens.push(Ok(SequenceStep {
                         delta: step.delta,
                         finish: step.finish,
                     }));
                 }
-                Err(e) => results.push(Err(e)),
+                Err(e) => tokens.push(Err(e)),
             }
         }
-        if fed.is_empty() {
-            return Ok(results);
+        let mut prefill = prefill.filter(|p| !p.is_prefilled());
+        let chunk = prefill.as_ref().map(|p| {
+            let room = if fed.is_empty() {
+                PREFILL_CHUNK_TOKENS
+            } else {
+                chunk_tokens.min(STEP_ROWS.saturating_sub(fed.len())).max(1)
+            };
+            (p.prefilled, (p.prefilled + room).min(p.prompt_ids.len()))
+        });
+        if fed.is_empty() && chunk.is_none() {
+            return Ok(StepOutcome {
+                tokens,
+                prefill_done: None,
+            });
         }
-        let tokens: Vec<u32> = fed.iter().map(|&(_, t)| t).collect();
-        let positions = batch_positions(seqs, &fed);
-        let embeds = self.thinker.text.embed(&tokens)?;
-        let mut caches: Vec<&mut KvCache> = Vec::with_capacity(fed.len());
+
+        // The rows: one new token per fed sequence, then the prompt chunk.
+        let ids: Vec<u32> = fed.iter().map(|&(_, t)| t).collect();
+        let mut positions = batch_positions(seqs, &fed);
+        let mut lens = vec![1; fed.len()];
+        let mut parts = Vec::with_capacity(2);
+        if !ids.is_empty() {
+            parts.push(self.thinker.text.embed(&ids)?.to_dtype(DType::F32)?);
+        }
+        if let (Some(p), Some((start, end))) = (prefill.as_ref(), chunk) {
+            parts.push(
+                p.embeds
+                    .narrow(1, start, end - start)?
+                    .to_dtype(DType::F32)?,
+            );
+            positions.extend(&p.positions.slice(start, end));
+            lens.push(end - start);
+        }
+        let embeds = Tensor::cat(&parts, 1)?;
+        let mut caches: Vec<&mut KvCache> = Vec::with_capacity(lens.len());
         let mut wanted = fed.iter().map(|&(i, _)| i).peekable();
         for (i, seq) in seqs.iter_mut().enumerate() {
             if wanted.peek() == Some(&i) {
@@ -189,15 +216,48 @@ impl Pipeline {
                 caches.push(&mut seq.cache);
             }
         }
+        if let Some(p) = prefill.as_mut() {
+            caches.push(&mut p.cache);
+        }
         let hidden = self
             .thinker
             .text
-            .forward_batch(&embeds, &positions, &mut caches)?;
-        let logits = self.thinker.text.logits(&hidden.squeeze(0)?)?;
-        for (row, &(i, _)) in fed.iter().enumerate() {
-            seqs[i].logits = Some(logits.get(row)?.to_vec1()?);
+            .forward_segments(&embeds, &positions, &mut caches, &lens)?
+            .squeeze(0)?;
+
+        // Logits of the fed rows, and of the chunk's last row when it ends the prompt.
+        let prefill_done =
+            chunk.map(|(_, end)| prefill.as_ref().is_some_and(|p| end == p.prompt_ids.len()));
+        let mut rows: Vec<u32> = (0..fed.len() as u32).collect();
+        if prefill_done == Some(true) {
+            rows.push(hidden.dim(0)? as u32 - 1);
         }
-        Ok(results)
+        let logits = if rows.is_empty() {
+            None
+        } else {
+            let index = Tensor::new(rows.as_slice(), hidden.device())?;
+            Some(self.thinker.text.logits(&hidden.index_select(&index, 0)?)?)
+        };
+        for (row, &(i, _)) in fed.iter().enumerate() {
+            if let Some(l) = &logits {
+                seqs[i].logits = Some(l.get(row)?.to_vec1()?);
+            }
+        }
+        if let (Some(p), Some((_, end))) = (prefill, chunk) {
+            p.prefilled = end;
+            if prefill_done == Some(true) {
+                if let Some(l) = &logits {
+                    p.logits = Some(l.get(fed.len())?.to_vec1()?);
+                }
+                self.prefix_cache.insert(&p.cache, &p.cuts);
+            }
+            // The whole step counts: the chunk's share of it is what it cost the others too.
+            p.timings.prefill_ms += t.elapsed().as_secs_f64() * 1e3;
+        }
+        Ok(StepOutcome {
+            tokens,
+            prefill_done,
+        })
     }
 
     /// The output of a finished (or stopped) sequence.
