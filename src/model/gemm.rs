@@ -260,16 +260,17 @@ mod avx512 {
                         )*
                     }
                     let (w1, w2) = (wp.add(k), wp.add(2 * k));
-                    // The next tile's lines at the same offset, a tile ahead: the weights come
-                    // from memory while this tile's FMAs run (a hint: past the last row it points
-                    // nowhere, which a prefetch may).
+                    // The next tile's lines at the same offset, a tile ahead, into L2: the weights
+                    // come from memory while this tile's FMAs run. (Into L1 — T0 — the 8-row LM
+                    // head took 28.6 ms instead of 22.7: the misses outran L1's fill buffers. A
+                    // hint: past the last row it points nowhere, which a prefetch may.)
                     let ahead = wp.wrapping_add(3 * k);
                     let full_end = slice.k0 + (slice.k1 - slice.k0) / 16 * 16;
                     let mut off = slice.k0;
                     while off < full_end {
-                        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(off).cast());
-                        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(k + off).cast());
-                        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(2 * k + off).cast());
+                        _mm_prefetch::<_MM_HINT_T1>(ahead.wrapping_add(off).cast());
+                        _mm_prefetch::<_MM_HINT_T1>(ahead.wrapping_add(k + off).cast());
+                        _mm_prefetch::<_MM_HINT_T1>(ahead.wrapping_add(2 * k + off).cast());
                         let wa = _mm512_loadu_ps(wp.add(off));
                         let wb = _mm512_loadu_ps(w1.add(off));
                         let wc = _mm512_loadu_ps(w2.add(off));
