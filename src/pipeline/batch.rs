@@ -44,11 +44,14 @@ pub struct Sequence {
 /// every row gets the result it gets alone (a decoded token's logits do not depend on the chunk).
 pub const STEP_ROWS: usize = crate::model::linear::GEMM_MAX_ROWS;
 
+/// One sequence's token of a step, or its own failure.
+pub type TokenResult = Result<SequenceStep, PipelineError>;
+
 /// What a step did.
 #[derive(Debug)]
 pub struct StepOutcome {
     /// One per sequence decoded, in order.
-    pub tokens: Vec<Result<SequenceStep, PipelineError>>,
+    pub tokens: Vec<TokenResult>,
     /// For the sequence prefilled (if one was): whether its prompt is all cached now.
     pub prefill_done: Option<bool>,
 }
@@ -145,6 +148,45 @@ impl Pipeline {
         chunk_tokens: usize,
     ) -> Result<StepOutcome, PipelineError> {
         let t = Instant::now();
+        let (tokens, fed) = self.sample_next(seqs);
+        let mut prefill = prefill.filter(|p| !p.is_prefilled());
+        let chunk = prefill.as_ref().map(|p| {
+            let room = if fed.is_empty() {
+                PREFILL_CHUNK_TOKENS
+            } else {
+                chunk_tokens.min(STEP_ROWS.saturating_sub(fed.len())).max(1)
+            };
+            (p.prefilled, (p.prefilled + room).min(p.prompt_ids.len()))
+        });
+        let (Some(p), Some((start, end))) = (prefill.as_mut(), chunk) else {
+            if !fed.is_empty() {
+                let logits = self.forward_rows(seqs, &fed, None)?;
+                self.hand_out(seqs, &fed, &logits)?;
+            }
+            return Ok(StepOutcome {
+                tokens,
+                prefill_done: None,
+            });
+        };
+        let done = end == p.prompt_ids.len();
+        let logits = self.forward_rows(seqs, &fed, Some((&mut **p, start, end, done)))?;
+        self.hand_out(seqs, &fed, &logits)?;
+        p.prefilled = end;
+        if done {
+            p.logits = Some(logits.get(fed.len())?.to_vec1()?);
+            self.prefix_cache.insert(&p.cache, &p.cuts);
+        }
+        // The whole step counts: the chunk's share of it is what it cost the others too.
+        p.timings.prefill_ms += t.elapsed().as_secs_f64() * 1e3;
+        Ok(StepOutcome {
+            tokens,
+            prefill_done: Some(done),
+        })
+    }
+
+    /// Each sequence's next token, sampled from its logits: its step, and (index, token) of those
+    /// that go on (to be fed).
+    fn sample_next(&self, seqs: &mut [&mut Sequence]) -> (Vec<TokenResult>, Vec<(usize, u32)>) {
         let mut tokens = Vec::with_capacity(seqs.len());
         let mut fed = Vec::new();
         for (i, seq) in seqs.iter_mut().enumerate() {
@@ -174,41 +216,26 @@ impl Pipeline {
                 Err(e) => tokens.push(Err(e)),
             }
         }
-        let mut prefill = prefill.filter(|p| !p.is_prefilled());
-        let chunk = prefill.as_ref().map(|p| {
-            let room = if fed.is_empty() {
-                PREFILL_CHUNK_TOKENS
-            } else {
-                chunk_tokens.min(STEP_ROWS.saturating_sub(fed.len())).max(1)
-            };
-            (p.prefilled, (p.prefilled + room).min(p.prompt_ids.len()))
-        });
-        if fed.is_empty() && chunk.is_none() {
-            return Ok(StepOutcome {
-                tokens,
-                prefill_done: None,
-            });
-        }
+        (tokens, fed)
+    }
 
-        // The rows: one new token per fed sequence, then the prompt chunk.
+    /// The step's decoder forward: one row per fed token, then rows `start..end` of `chunk`'s
+    /// prompt. Returns the logits `[n, vocab]` of the fed rows, then of the chunk's last row when
+    /// it ends the prompt (`done`); no rows when neither is wanted.
+    fn forward_rows(
+        &self,
+        seqs: &mut [&mut Sequence],
+        fed: &[(usize, u32)],
+        chunk: Option<(&mut Sequence, usize, usize, bool)>,
+    ) -> Result<Tensor, PipelineError> {
         let ids: Vec<u32> = fed.iter().map(|&(_, t)| t).collect();
-        let mut positions = batch_positions(seqs, &fed);
+        let mut positions = batch_positions(seqs, fed);
         let mut lens = vec![1; fed.len()];
         let mut parts = Vec::with_capacity(2);
         if !ids.is_empty() {
             parts.push(self.thinker.text.embed(&ids)?.to_dtype(DType::F32)?);
         }
-        if let (Some(p), Some((start, end))) = (prefill.as_ref(), chunk) {
-            parts.push(
-                p.embeds
-                    .narrow(1, start, end - start)?
-                    .to_dtype(DType::F32)?,
-            );
-            positions.extend(&p.positions.slice(start, end));
-            lens.push(end - start);
-        }
-        let embeds = Tensor::cat(&parts, 1)?;
-        let mut caches: Vec<&mut KvCache> = Vec::with_capacity(lens.len());
+        let mut caches: Vec<&mut KvCache> = Vec::with_capacity(fed.len() + 1);
         let mut wanted = fed.iter().map(|&(i, _)| i).peekable();
         for (i, seq) in seqs.iter_mut().enumerate() {
             if wanted.peek() == Some(&i) {
@@ -216,48 +243,44 @@ impl Pipeline {
                 caches.push(&mut seq.cache);
             }
         }
-        if let Some(p) = prefill.as_mut() {
+        let mut last_row = false;
+        if let Some((p, start, end, done)) = chunk {
+            let rows = p.embeds.narrow(1, start, end - start)?;
+            parts.push(rows.to_dtype(DType::F32)?);
+            positions.extend(&p.positions.slice(start, end));
+            lens.push(end - start);
             caches.push(&mut p.cache);
+            last_row = done;
         }
+        let embeds = Tensor::cat(&parts, 1)?;
         let hidden = self
             .thinker
             .text
             .forward_segments(&embeds, &positions, &mut caches, &lens)?
             .squeeze(0)?;
-
-        // Logits of the fed rows, and of the chunk's last row when it ends the prompt.
-        let prefill_done =
-            chunk.map(|(_, end)| prefill.as_ref().is_some_and(|p| end == p.prompt_ids.len()));
         let mut rows: Vec<u32> = (0..fed.len() as u32).collect();
-        if prefill_done == Some(true) {
+        if last_row {
             rows.push(hidden.dim(0)? as u32 - 1);
         }
-        let logits = if rows.is_empty() {
-            None
-        } else {
-            let index = Tensor::new(rows.as_slice(), hidden.device())?;
-            Some(self.thinker.text.logits(&hidden.index_select(&index, 0)?)?)
-        };
+        if rows.is_empty() {
+            // A chunk in mid-prompt alone: no logits wanted (none is ever read from this).
+            return Ok(hidden.narrow(0, 0, 0)?);
+        }
+        let index = Tensor::new(rows.as_slice(), hidden.device())?;
+        Ok(self.thinker.text.logits(&hidden.index_select(&index, 0)?)?)
+    }
+
+    /// Row r of `logits` to the r-th fed sequence, for its next token.
+    fn hand_out(
+        &self,
+        seqs: &mut [&mut Sequence],
+        fed: &[(usize, u32)],
+        logits: &Tensor,
+    ) -> Result<(), PipelineError> {
         for (row, &(i, _)) in fed.iter().enumerate() {
-            if let Some(l) = &logits {
-                seqs[i].logits = Some(l.get(row)?.to_vec1()?);
-            }
+            seqs[i].logits = Some(logits.get(row)?.to_vec1()?);
         }
-        if let (Some(p), Some((_, end))) = (prefill, chunk) {
-            p.prefilled = end;
-            if prefill_done == Some(true) {
-                if let Some(l) = &logits {
-                    p.logits = Some(l.get(fed.len())?.to_vec1()?);
-                }
-                self.prefix_cache.insert(&p.cache, &p.cuts);
-            }
-            // The whole step counts: the chunk's share of it is what it cost the others too.
-            p.timings.prefill_ms += t.elapsed().as_secs_f64() * 1e3;
-        }
-        Ok(StepOutcome {
-            tokens,
-            prefill_done,
-        })
+        Ok(())
     }
 
     /// The output of a finished (or stopped) sequence.
