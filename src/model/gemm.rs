@@ -93,9 +93,9 @@ mod avx512 {
             let last = (first + group).min(n);
             for r0 in (0..rows).step_by(ROWS) {
                 let r1 = (r0 + ROWS).min(rows);
-                // SAFETY: `available()` checked AVX-512F and VL; every index is in bounds of `x`, `w` and
-                // `out` (rows r0..r1 < rows, weight rows first..last ≤ n), and this task alone
-                // writes columns first..last.
+                // SAFETY: `available()` checked AVX-512F and VL; every index is in bounds of `x`,
+                // `w` and `out` (rows r0..r1 < rows, weight rows first..last ≤ n), and this task
+                // alone writes columns first..last.
                 unsafe { block(x, w, k, n, r0, r1, first, last, dst) };
             }
         });
@@ -137,8 +137,8 @@ mod avx512 {
 
     /// Weight rows `first..last` against `R` input rows at `xp`, in sub-groups of [`SUB`] rows
     /// and slices of `k` whose `R` input rows fill [`SLICE_BYTES`]: the slice of the inputs and the
-    /// sub-group's partial sums (≤ 16 KB) stay in L1 while its weight rows pass two at a time (an
-    /// odd last one alone). Without the slicing, 8 input rows of a 2816-wide product (90 KB) came
+    /// sub-group's partial sums (≤ 15 KB) stay in L1 while its weight rows pass three at a time (the
+    /// rest one by one). Without the slicing, 8 input rows of a 2816-wide product (90 KB) came
     /// from L2 at every chunk; a product narrow enough is one slice, so its weights stream in
     /// order.
     #[allow(clippy::too_many_arguments)]
