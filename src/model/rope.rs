@@ -316,10 +316,8 @@ impl Walk {
             h: Vec::new(),
             w: Vec::new(),
         };
-        for s in self.segments {
-            out.t.extend(s.t);
-            out.h.extend(s.h);
-            out.w.extend(s.w);
+        for s in &self.segments {
+            out.extend(s);
         }
         out
     }
