@@ -61,6 +61,40 @@ fn gemm_rows(c: &mut Criterion) {
     group.finish();
 }
 
+/// The `--quant` products (`model::q8`, `model::q4k`) at the row counts of a decode step, a batched
+/// step of eight and a prefill chunk, for the mid decoder's shapes and its LM head; `QUANT_ROWS=N`
+/// and `DECODE_QUANT=q8_0|q4k` pick one.
+fn quant_rows(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("quant_rows");
+    group.sample_size(10);
+    let only_rows: Option<usize> = std::env::var("QUANT_ROWS")
+        .ok()
+        .and_then(|v| v.parse().ok());
+    let only_quant = std::env::var("DECODE_QUANT").ok();
+    for quant in [Quant::Q8_0, Quant::Q4K] {
+        if only_quant.as_deref().is_some_and(|o| o != quant.name()) {
+            continue;
+        }
+        for (k, n) in [(1024, 2816), (2816, 1024), (1024, 151_936)] {
+            let w = Tensor::randn(0f32, 0.02, (n, k), &dev).expect("weights");
+            let layer = Linear::new(candle_nn::Linear::new(w, None))
+                .quantized(quant)
+                .expect("quantize");
+            for rows in [1usize, 8, 64] {
+                if only_rows.is_some_and(|o| o != rows) || (n > 100_000 && rows > 8) {
+                    continue;
+                }
+                let x = Tensor::randn(0f32, 1.0, (1, rows, k), &dev).expect("input");
+                group.bench_function(format!("{} {rows}x{k}x{n}", quant.name()), |b| {
+                    b.iter(|| layer.forward(&x).expect("product"))
+                });
+            }
+        }
+    }
+    group.finish();
+}
+
 fn decode_step(c: &mut Criterion) {
     let dev = Device::Cpu;
     let config = ModelConfig::from_json_str(
@@ -150,5 +184,5 @@ fn decode_step(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, gemv, gemm_rows, decode_step);
+criterion_group!(benches, gemv, gemm_rows, quant_rows, decode_step);
 criterion_main!(benches);

@@ -17,5 +17,6 @@ pub mod plan;
 pub mod prompt;
 pub mod server;
 pub mod tensor_util;
+pub mod threads;
 pub mod vision;
 pub mod weights;

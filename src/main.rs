@@ -1,6 +1,8 @@
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
+    // Before any thread starts (it writes the environment).
+    echovla::threads::init();
     let cli = echovla::cli::Cli::parse();
     match echovla::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -60,8 +60,9 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Inspect(args) => inspect::run(args),
-        Command::Generate(args) => generate::run(args),
-        Command::Plan(args) => plan::run(*args),
+        // The model's work on the compute pool (`threads::on_pool`); `serve` does it per step.
+        Command::Generate(args) => crate::threads::on_pool(|| generate::run(args)),
+        Command::Plan(args) => crate::threads::on_pool(|| plan::run(*args)),
         Command::AudioFeatures(args) => audio_features::run(args),
         Command::ImageFeatures(args) => image_features::run(args),
         Command::Arousal(args) => arousal::run(args),

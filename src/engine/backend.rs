@@ -80,7 +80,7 @@ pub struct StepResult {
 }
 
 /// The sequences a batching backend holds for the scheduler, by id.
-pub trait Batcher {
+pub trait Batcher: Send {
     /// Starts a prepared task as a sequence (its media through the encoders; no decoder work yet).
     fn start(&mut self, id: SequenceId, task: &Task) -> Result<(), PipelineError>;
 

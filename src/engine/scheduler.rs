@@ -291,9 +291,10 @@ fn batcher<B: Backend>(backend: &mut B) -> Result<&mut dyn Batcher, EngineError>
     })
 }
 
-/// Runs a backend call, containing a panic as that call's error.
-fn guarded<T>(f: impl FnOnce() -> Result<T, PipelineError>) -> Result<T, EngineError> {
-    match catch_unwind(AssertUnwindSafe(f)) {
+/// Runs a backend call on the compute pool (`threads::on_pool`: its parallel loops then split by
+/// work stealing), containing a panic as that call's error.
+fn guarded<T: Send>(f: impl FnOnce() -> Result<T, PipelineError> + Send) -> Result<T, EngineError> {
+    match crate::threads::on_pool(|| catch_unwind(AssertUnwindSafe(f))) {
         Ok(result) => result.map_err(EngineError::from),
         Err(payload) => {
             let message = panic_message(&*payload);

@@ -85,12 +85,15 @@ pub(super) fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
         }
         ControlFlow::Continue(())
     };
-    let result = catch_unwind(AssertUnwindSafe(|| match &job.task {
-        Task::Session(step) => backend.session(step, &mut on_text).map(Output::Step),
-        task => backend
-            .run(task, &mut on_text)
-            .map(|c| Output::Completion(Box::new(c))),
-    }));
+    // On the compute pool (`threads::on_pool`): the model's parallel loops split by work stealing.
+    let result = crate::threads::on_pool(|| {
+        catch_unwind(AssertUnwindSafe(|| match &job.task {
+            Task::Session(step) => backend.session(step, &mut on_text).map(Output::Step),
+            task => backend
+                .run(task, &mut on_text)
+                .map(|c| Output::Completion(Box::new(c))),
+        }))
+    });
     metrics.in_flight.decrement(1.0);
     shared.remove_running(&job.cancel);
     let result = match result {
