@@ -96,6 +96,8 @@ fn quant_rows(c: &mut Criterion) {
 }
 
 fn decode_step(c: &mut Criterion) {
+    // As `echovla`'s main does (before the first parallel loop starts rayon's threads).
+    echovla::threads::init();
     let dev = Device::Cpu;
     let config = ModelConfig::from_json_str(
         r#"{"model_type": "qwen2_5_omni_thinker", "text_config": {
@@ -129,12 +131,15 @@ fn decode_step(c: &mut Criterion) {
             .forward(&embeds, &Positions3::text(0, prompt.len()), &mut cache)
             .expect("prefill");
         let next = model.embed(&[4242]).expect("embed");
+        // On the compute pool, as the server and the CLI run it (`threads::on_pool`).
         let step = |cache: &mut echovla::model::kv_cache::KvCache| {
-            let h = model
-                .forward(&next, &Positions3::text(256, 1), cache)
-                .expect("step");
-            cache.truncate(256);
-            model.logits(&h).expect("logits")
+            echovla::threads::on_pool(|| {
+                let h = model
+                    .forward(&next, &Positions3::text(256, 1), cache)
+                    .expect("step");
+                cache.truncate(256);
+                model.logits(&h).expect("logits")
+            })
         };
         // The logits' error against f32 for the same prompt (random weights: a property of the
         // format, not of a trained model's margins — tests/quant.rs has those).
@@ -169,14 +174,16 @@ fn decode_step(c: &mut Criterion) {
             };
             group.bench_function(format!("{name} batch of 8"), |b| {
                 b.iter(|| {
-                    let mut refs: Vec<_> = caches.iter_mut().collect();
-                    let h = model
-                        .forward_segments(&next8, &positions, &mut refs, &[1; 8])
-                        .expect("batched step");
-                    for c in caches.iter_mut() {
-                        c.truncate(256);
-                    }
-                    model.logits(&h).expect("logits")
+                    echovla::threads::on_pool(|| {
+                        let mut refs: Vec<_> = caches.iter_mut().collect();
+                        let h = model
+                            .forward_segments(&next8, &positions, &mut refs, &[1; 8])
+                            .expect("batched step");
+                        for c in caches.iter_mut() {
+                            c.truncate(256);
+                        }
+                        model.logits(&h).expect("logits")
+                    })
                 })
             });
         }

@@ -9,6 +9,12 @@
 
 use candle_core::quantized::k_quants::{BlockQ4K, GgmlType};
 
+/// How far ahead of the super-block being multiplied its weights are prefetched into L1. Without
+/// it the kernel waited on the weight loads: the L2 streamer does not cross 4 KB pages, and the
+/// 8-bit activations leave the integer units idle between misses (mid LM head, 1 row: 5.8 → 3.4
+/// ms, 92 MB at 27 GB/s; 512 B: 5.3, 1 KB: 4.1, 4 KB: 3.3; benches/RESULTS.md).
+const PREFETCH_BYTES: usize = 2048;
+
 /// Values per super-block.
 pub const SUPER: usize = 256;
 const SUBS: usize = 8;
@@ -252,6 +258,13 @@ unsafe fn dot_avx512(w: &[WeightBlock], x: &[ActivationBlock]) -> f32 {
     let mut acc = _mm512_setzero_ps();
     let mut mins_total = 0f32;
     for (wb, xb) in w.iter().zip(x) {
+        // Past the last row's end too: a prefetch never faults.
+        let ahead = (wb as *const WeightBlock)
+            .cast::<i8>()
+            .wrapping_add(PREFETCH_BYTES);
+        _mm_prefetch::<_MM_HINT_T0>(ahead);
+        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(128));
         let scales = _mm512_castsi128_si512(_mm_cvtepu8_epi16(_mm_loadl_epi64(
             wb.scales.as_ptr().cast(),
         )));

@@ -5,6 +5,10 @@
 
 /// Values per block.
 pub const BLOCK: usize = 32;
+/// How far ahead of the block pair being multiplied its weights (and their scales, as far ahead in
+/// blocks) are prefetched into L1: the L2 streamer alone left the kernel waiting on weight loads
+/// (as in `model::q4k`; benches/RESULTS.md).
+const PREFETCH_BYTES: usize = 2048;
 
 /// Rows of values in 8-bit blocks: a weight `[n, k]` or a batch of activation rows.
 #[derive(Debug, Clone, Default)]
@@ -130,6 +134,9 @@ unsafe fn dot_blocks_avx512(wq: &[i8], ws: &[f32], xq: &[i8], xs: &[f32]) -> f32
     let zero = _mm512_setzero_si512();
     let mut acc = _mm512_setzero_ps();
     for p in 0..pairs {
+        // Past the row's end too (the next rows follow): a prefetch never faults.
+        _mm_prefetch::<_MM_HINT_T0>(wq.as_ptr().wrapping_add(p * 2 * BLOCK + PREFETCH_BYTES));
+        _mm_prefetch::<_MM_HINT_T0>(ws.as_ptr().wrapping_add(2 * p + PREFETCH_BYTES / BLOCK).cast());
         let w = _mm512_loadu_si512(wq.as_ptr().add(p * 2 * BLOCK).cast());
         let x = _mm512_loadu_si512(xq.as_ptr().add(p * 2 * BLOCK).cast());
         let negative = _mm512_movepi8_mask(w);
