@@ -1,4 +1,5 @@
-//! Causal self-attention of the text decoder with memory linear in the prompt.
+//! Causal self-attention of the text decoder with memory linear in the prompt (a decode step's single
+//! query takes the fused `model::decode_attention` on the CPU).
 //!
 //! Transformers' eager path (and this decoder before) builds the whole `[heads, L, L]` score matrix and
 //! an `[L, L]` mask: a 65 k-token prompt needs tens of GB. Here the queries go in chunks whose score
@@ -13,6 +14,7 @@
 
 use candle_core::{Device, Result, Tensor};
 
+use super::decode_attention::decode_attention;
 use super::fast_softmax::{causal_softmax_last_dim, supports_in_place};
 
 /// Largest attention-score tensor (elements) computed at once: 32 MiB of f32. The softmax and the
@@ -25,6 +27,20 @@ pub const SCORE_BUDGET: usize = 1 << 23;
 /// rows appended); the query heads of kv group `g` are `g·n_rep .. (g+1)·n_rep` (repeat_kv's order).
 /// Returns `[b, heads, l, d]`.
 pub fn causal_attention(q: &Tensor, k: &Tensor, v: &Tensor, n_rep: usize) -> Result<Tensor> {
+    // A decode step's single query: the fused op where it applies.
+    if let Some(out) = decode_attention(q, k, v, n_rep) {
+        return out;
+    }
+    causal_attention_general(q, k, v, n_rep)
+}
+
+/// [`causal_attention`] by candle ops, for any number of queries.
+pub(crate) fn causal_attention_general(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    n_rep: usize,
+) -> Result<Tensor> {
     let (b, heads, l, _) = q.dims4()?;
     let total = k.dim(2)?;
     if total < l {

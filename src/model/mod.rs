@@ -3,6 +3,7 @@
 pub mod attention;
 pub mod audio_encoder;
 pub mod audio_stream;
+pub mod decode_attention;
 pub mod fast_softmax;
 pub mod gemm;
 pub mod kv_cache;

@@ -136,7 +136,11 @@ unsafe fn dot_blocks_avx512(wq: &[i8], ws: &[f32], xq: &[i8], xs: &[f32]) -> f32
     for p in 0..pairs {
         // Past the row's end too (the next rows follow): a prefetch never faults.
         _mm_prefetch::<_MM_HINT_T0>(wq.as_ptr().wrapping_add(p * 2 * BLOCK + PREFETCH_BYTES));
-        _mm_prefetch::<_MM_HINT_T0>(ws.as_ptr().wrapping_add(2 * p + PREFETCH_BYTES / BLOCK).cast());
+        _mm_prefetch::<_MM_HINT_T0>(
+            ws.as_ptr()
+                .wrapping_add(2 * p + PREFETCH_BYTES / BLOCK)
+                .cast(),
+        );
         let w = _mm512_loadu_si512(wq.as_ptr().add(p * 2 * BLOCK).cast());
         let x = _mm512_loadu_si512(xq.as_ptr().add(p * 2 * BLOCK).cast());
         let negative = _mm512_movepi8_mask(w);
