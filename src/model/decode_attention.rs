@@ -226,7 +226,8 @@ mod tests {
             let want = crate::model::attention::causal_attention_general(&q, &k, &v, n_rep)?;
             assert_eq!(got.dims(), want.dims());
             let err = rel_l2(&got, &want)?;
-            assert!(err < 1e-6, "heads {heads} kv {kv} total {total}: {err}");
+            // Only the summation order differs: f32 sums of ~2000 products drift by ~1e-6.
+            assert!(err < 1e-5, "heads {heads} kv {kv} total {total}: {err}");
         }
         Ok(())
     }

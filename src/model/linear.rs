@@ -233,19 +233,24 @@ fn gemv(x: &[f32], w: &[f32], n: usize, k: usize) -> Vec<f32> {
 /// `out[r·n + j] = f(j, r)` for `rows` inputs and `n` outputs, the outputs split over rayon's
 /// threads so that each weight row is read once for all inputs.
 fn by_outputs(rows: usize, n: usize, f: impl Fn(usize, usize) -> f32 + Sync) -> Vec<f32> {
+    by_output_tasks(rows, n, |first, out| {
+        for (o, slots) in out.chunks_mut(rows.max(1)).enumerate() {
+            for (r, slot) in slots.iter_mut().enumerate() {
+                *slot = f(first + o, r);
+            }
+        }
+    })
+}
+
+/// As [`by_outputs`], with `f(first, out)` filling a task's outputs `first..` for all `rows`
+/// inputs at once: `out[o·rows + r]` is output `first + o` of input `r`.
+fn by_output_tasks(rows: usize, n: usize, f: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
     // Column-major while computing (outputs of one task contiguous), transposed at the end.
     let mut by_output = vec![0f32; n * rows];
     by_output
         .par_chunks_mut(OUTPUTS_PER_TASK * rows.max(1))
         .enumerate()
-        .for_each(|(task, out)| {
-            let first = task * OUTPUTS_PER_TASK;
-            for (o, slots) in out.chunks_mut(rows.max(1)).enumerate() {
-                for (r, slot) in slots.iter_mut().enumerate() {
-                    *slot = f(first + o, r);
-                }
-            }
-        });
+        .for_each(|(task, out)| f(task * OUTPUTS_PER_TASK, out));
     if rows <= 1 {
         return by_output;
     }
@@ -288,20 +293,36 @@ fn quantize_weight_q8(weight: &Tensor) -> Result<Q8Rows> {
     Ok(rows)
 }
 
-/// `x [rows, k] · Wᵀ` for `W` in our q8 layout: the inputs quantized once, one row dot product
-/// per (output, input) pair.
+/// `x [rows, k] · Wᵀ` for `W` in our q8 layout: the inputs quantized once (in groups of
+/// `q8::ROWS`), each weight row read once per group of inputs.
 fn q8_matmul(x: &[f32], w: &Q8Rows, n: usize, k: usize) -> Vec<f32> {
-    let xq = Q8Rows::quantize(x, k);
-    let dot = q8::row_dot();
-    by_outputs(xq.rows(), n, |j, r| dot(w, j, &xq, r))
+    let groups: Vec<Q8Rows> = x
+        .chunks(q8::ROWS * k)
+        .map(|rows| Q8Rows::quantize(rows, k))
+        .collect();
+    let dot = q8::rows_dot();
+    let rows = x.len() / k.max(1);
+    by_output_tasks(rows, n, |first, out| {
+        for (g, group) in groups.iter().enumerate() {
+            dot(w, first, group, &mut out[g * q8::ROWS..], rows);
+        }
+    })
 }
 
-/// `x [rows, k] · Wᵀ` for `W` in Q4_K: the inputs quantized once to 8 bits (q8_K), one row dot
-/// product per (output, input) pair.
+/// `x [rows, k] · Wᵀ` for `W` in Q4_K: the inputs quantized once to 8 bits (q8_K, in groups of
+/// `q4k::ROWS`), each weight row read and unpacked once per group of inputs.
 fn q4k_matmul(x: &[f32], w: &Q4KRows, n: usize, k: usize) -> Vec<f32> {
-    let xq = Q8KRows::quantize(x, k);
-    let dot = q4k::row_dot();
-    by_outputs(xq.rows(), n, |j, r| dot(w, j, &xq, r))
+    let groups: Vec<Q8KRows> = x
+        .chunks(q4k::ROWS * k)
+        .map(|rows| Q8KRows::quantize(rows, k))
+        .collect();
+    let dot = q4k::rows_dot();
+    let rows = x.len() / k.max(1);
+    by_output_tasks(rows, n, |first, out| {
+        for (g, group) in groups.iter().enumerate() {
+            dot(w, first, group, &mut out[g * q4k::ROWS..], rows);
+        }
+    })
 }
 
 impl QuantWeight {

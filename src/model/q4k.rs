@@ -107,40 +107,20 @@ impl Q8KRows {
     /// `values` `[rows, k]` quantized as candle's `quantize_row_q8k` does: per super-block, the
     /// value of largest magnitude maps to −127, the rest round to nearest.
     pub fn quantize(values: &[f32], k: usize) -> Self {
-        let blocks = values
-            .chunks_exact(SUPER)
-            .map(|x| {
-                let (mut amax, mut max) = (0f32, 0f32);
-                for &v in x {
-                    if v.abs() > amax {
-                        amax = v.abs();
-                        max = v;
-                    }
-                }
-                let mut b = ActivationBlock {
-                    d: 0.0,
-                    qs: [0; SUPER],
-                    sums: [0; SUBS],
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F (checked above); the body is safe code.
+                return Self {
+                    blocks: unsafe { quantize_blocks_avx512(values) },
+                    k,
                 };
-                if amax == 0.0 {
-                    return b;
-                }
-                let iscale = -127.0 / max;
-                for (s, sub) in x.chunks_exact(SUB).enumerate() {
-                    let at = PLACE[s] * SUB;
-                    let mut sum = 0i16;
-                    for (i, &v) in sub.iter().enumerate() {
-                        let q = (iscale * v).round().clamp(-128.0, 127.0) as i8;
-                        b.qs[at + i] = q;
-                        sum += q as i16;
-                    }
-                    b.sums[s] = sum;
-                }
-                b.d = 1.0 / iscale;
-                b
-            })
-            .collect();
-        Self { blocks, k }
+            }
+        }
+        Self {
+            blocks: quantize_blocks(values),
+            k,
+        }
     }
 
     pub fn rows(&self) -> usize {
@@ -151,6 +131,51 @@ impl Q8KRows {
         let per_row = self.k / SUPER;
         &self.blocks[r * per_row..(r + 1) * per_row]
     }
+}
+
+/// [`quantize_blocks`] compiled for AVX-512: the build targets baseline x86-64, where `round` is
+/// a call to libm per value (a batched decode step quantizes ~70 k activations per layer).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn quantize_blocks_avx512(values: &[f32]) -> Vec<ActivationBlock> {
+    quantize_blocks(values)
+}
+
+#[inline(always)]
+fn quantize_blocks(values: &[f32]) -> Vec<ActivationBlock> {
+    values
+        .chunks_exact(SUPER)
+        .map(|x| {
+            let (mut amax, mut max) = (0f32, 0f32);
+            for &v in x {
+                if v.abs() > amax {
+                    amax = v.abs();
+                    max = v;
+                }
+            }
+            let mut b = ActivationBlock {
+                d: 0.0,
+                qs: [0; SUPER],
+                sums: [0; SUBS],
+            };
+            if amax == 0.0 {
+                return b;
+            }
+            let iscale = -127.0 / max;
+            for (s, sub) in x.chunks_exact(SUB).enumerate() {
+                let at = PLACE[s] * SUB;
+                let mut sum = 0i16;
+                for (i, &v) in sub.iter().enumerate() {
+                    let q = (iscale * v).round().clamp(-128.0, 127.0) as i8;
+                    b.qs[at + i] = q;
+                    sum += q as i16;
+                }
+                b.sums[s] = sum;
+            }
+            b.d = 1.0 / iscale;
+            b
+        })
+        .collect()
 }
 
 fn nibble(b: &WeightBlock, v: usize) -> u8 {
@@ -196,55 +221,107 @@ fn unpack(block: &BlockQ4K) -> WeightBlock {
     }
 }
 
-/// `Σ w·x` of row `j` of `w` and row `r` of `x` (same width).
-pub type RowDot = fn(&Q4KRows, usize, &Q8KRows, usize) -> f32;
+/// Input rows one call of a [`RowsDot`] multiplies by a weight row at most.
+pub const ROWS: usize = 8;
 
-/// The fastest row dot product this CPU runs.
-pub fn row_dot() -> RowDot {
+/// For the weight rows `first..first + n` and every row `r` of `x` (at most [`ROWS`]; same width):
+/// `out[o·stride + r] = Σ w_(first+o)·x_r`, `n = out.len().div_ceil(stride)`. Each weight row is
+/// read and unpacked once for all the input rows.
+pub type RowsDot = fn(&Q4KRows, usize, &Q8KRows, &mut [f32], usize);
+
+/// The fastest [`RowsDot`] this CPU runs. Every kernel sums a product the same way whatever the
+/// number of rows, so a row's results do not depend on what shares the call.
+pub fn rows_dot() -> RowsDot {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f")
             && std::arch::is_x86_feature_detected!("avx512bw")
         {
-            return row_dot_avx512;
+            return rows_dot_avx512;
         }
     }
-    row_dot_portable
+    rows_dot_portable
 }
 
-fn row_dot_portable(w: &Q4KRows, j: usize, x: &Q8KRows, r: usize) -> f32 {
-    w.row(j)
-        .iter()
-        .zip(x.row(r))
-        .map(|(wb, xb)| {
-            let (mut scaled, mut mins) = (0i32, 0i32);
-            for (s, place) in PLACE.iter().enumerate() {
-                let at = place * SUB;
-                let dot: i32 = (0..SUB)
-                    .map(|i| nibble(wb, s * SUB + i) as i32 * xb.qs[at + i] as i32)
-                    .sum();
-                scaled += wb.scales[s] as i32 * dot;
-                mins += wb.mins[s] as i32 * xb.sums[s] as i32;
-            }
-            xb.d * (wb.d * scaled as f32 - wb.dmin * mins as f32)
-        })
-        .sum()
+fn rows_dot_portable(w: &Q4KRows, first: usize, x: &Q8KRows, out: &mut [f32], stride: usize) {
+    for (o, outs) in out.chunks_mut(stride).enumerate() {
+        for (r, slot) in outs.iter_mut().take(x.rows()).enumerate() {
+            *slot = w
+                .row(first + o)
+                .iter()
+                .zip(x.row(r))
+                .map(|(wb, xb)| {
+                    let (mut scaled, mut mins) = (0i32, 0i32);
+                    for (s, place) in PLACE.iter().enumerate() {
+                        let at = place * SUB;
+                        let dot: i32 = (0..SUB)
+                            .map(|i| nibble(wb, s * SUB + i) as i32 * xb.qs[at + i] as i32)
+                            .sum();
+                        scaled += wb.scales[s] as i32 * dot;
+                        mins += wb.mins[s] as i32 * xb.sums[s] as i32;
+                    }
+                    xb.d * (wb.d * scaled as f32 - wb.dmin * mins as f32)
+                })
+                .sum();
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
-fn row_dot_avx512(w: &Q4KRows, j: usize, x: &Q8KRows, r: usize) -> f32 {
-    // SAFETY: chosen by `row_dot` only when the CPU has AVX-512F and AVX-512BW; both rows hold
-    // whole blocks of the same width, which is all the kernel reads.
-    unsafe { dot_avx512(w.row(j), x.row(r)) }
+fn rows_dot_avx512(w: &Q4KRows, first: usize, x: &Q8KRows, out: &mut [f32], stride: usize) {
+    let (rows, outputs) = (x.rows(), out.len().div_ceil(stride.max(1)));
+    assert!(rows <= ROWS && rows <= stride && w.k == x.k && first + outputs <= w.rows());
+    assert!(outputs == 0 || (outputs - 1) * stride + rows <= out.len());
+    macro_rules! run {
+        ($r:literal) => {
+            // SAFETY: chosen by `rows_dot` only when the CPU has AVX-512F and AVX-512BW; the rows
+            // and the output slots exist (asserted) and the rows hold whole blocks of the same
+            // width, all the kernel reads.
+            unsafe { dot_rows_avx512::<$r>(w, first..first + outputs, x, out, stride) }
+        };
+    }
+    match rows {
+        0 => {}
+        1 => run!(1),
+        2 => run!(2),
+        3 => run!(3),
+        4 => run!(4),
+        5 => run!(5),
+        6 => run!(6),
+        7 => run!(7),
+        _ => run!(8),
+    }
 }
 
 /// Per super-block, two steps of 128 values: one 64-byte load of nibbles gives sub-blocks
 /// (4p, 4p+2) in its low nibbles and (4p+1, 4p+3) in its high ones, multiplied (`maddubs`: the
 /// nibbles are unsigned) by the activations stored in that order, each 16-bit pair sum then
 /// weighted by its sub-block's scale (`madd`) into 32 bits; the mins come from the activation sums.
+/// The nibbles and the scales are unpacked once for the `R` input rows.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn dot_avx512(w: &[WeightBlock], x: &[ActivationBlock]) -> f32 {
+unsafe fn dot_rows_avx512<const R: usize>(
+    w: &Q4KRows,
+    outputs: std::ops::Range<usize>,
+    x: &Q8KRows,
+    out: &mut [f32],
+    stride: usize,
+) {
+    let x_rows: [&[ActivationBlock]; R] = std::array::from_fn(|r| x.row(r));
+    for (o, j) in outputs.enumerate() {
+        dot_row_avx512::<R>(w.row(j), &x_rows, &mut out[o * stride..o * stride + R]);
+    }
+}
+
+/// One weight row of [`dot_rows_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn dot_row_avx512<const R: usize>(
+    w: &[WeightBlock],
+    x_rows: &[&[ActivationBlock]; R],
+    out: &mut [f32],
+) {
     use std::arch::x86_64::*;
     let low_nibbles = _mm512_set1_epi8(0x0F);
     // Lane picks of the eight 16-bit scales: [s]×16 in the low 256 bits, [s+2]×16 in the high.
@@ -255,9 +332,9 @@ unsafe fn dot_avx512(w: &[WeightBlock], x: &[ActivationBlock]) -> f32 {
         )
     };
     let picks = [pick(0, 2), pick(1, 3), pick(4, 6), pick(5, 7)];
-    let mut acc = _mm512_setzero_ps();
-    let mut mins_total = 0f32;
-    for (wb, xb) in w.iter().zip(x) {
+    let mut acc = [_mm512_setzero_ps(); R];
+    let mut mins_total = [0f32; R];
+    for (b, wb) in w.iter().enumerate() {
         // Past the last row's end too: a prefetch never faults.
         let ahead = (wb as *const WeightBlock)
             .cast::<i8>()
@@ -268,29 +345,42 @@ unsafe fn dot_avx512(w: &[WeightBlock], x: &[ActivationBlock]) -> f32 {
         let scales = _mm512_castsi128_si512(_mm_cvtepu8_epi16(_mm_loadl_epi64(
             wb.scales.as_ptr().cast(),
         )));
-        let mut sums = _mm512_setzero_si512();
+        let mut nibbles = [_mm512_setzero_si512(); 4];
+        let mut weights = [_mm512_setzero_si512(); 4];
         for p in 0..2 {
             let q = _mm512_loadu_si512(wb.qs.as_ptr().add(64 * p).cast());
-            let low = _mm512_and_si512(q, low_nibbles);
-            let high = _mm512_and_si512(_mm512_srli_epi16::<4>(q), low_nibbles);
-            let x_low = _mm512_loadu_si512(xb.qs.as_ptr().add(128 * p).cast());
-            let x_high = _mm512_loadu_si512(xb.qs.as_ptr().add(128 * p + 64).cast());
-            let scale_low = _mm512_permutexvar_epi16(picks[2 * p], scales);
-            let scale_high = _mm512_permutexvar_epi16(picks[2 * p + 1], scales);
-            let low = _mm512_madd_epi16(_mm512_maddubs_epi16(low, x_low), scale_low);
-            let high = _mm512_madd_epi16(_mm512_maddubs_epi16(high, x_high), scale_high);
-            sums = _mm512_add_epi32(sums, _mm512_add_epi32(low, high));
+            nibbles[2 * p] = _mm512_and_si512(q, low_nibbles);
+            nibbles[2 * p + 1] = _mm512_and_si512(_mm512_srli_epi16::<4>(q), low_nibbles);
+            weights[2 * p] = _mm512_permutexvar_epi16(picks[2 * p], scales);
+            weights[2 * p + 1] = _mm512_permutexvar_epi16(picks[2 * p + 1], scales);
         }
-        acc = _mm512_fmadd_ps(_mm512_cvtepi32_ps(sums), _mm512_set1_ps(wb.d * xb.d), acc);
-        let mins: i32 = wb
-            .mins
-            .iter()
-            .zip(&xb.sums)
-            .map(|(&m, &s)| m as i32 * s as i32)
-            .sum();
-        mins_total += wb.dmin * xb.d * mins as f32;
+        for ((a, m), xr) in acc.iter_mut().zip(mins_total.iter_mut()).zip(x_rows) {
+            let xb = &xr[b];
+            let mut sums = _mm512_setzero_si512();
+            for p in 0..2 {
+                let x_low = _mm512_loadu_si512(xb.qs.as_ptr().add(128 * p).cast());
+                let x_high = _mm512_loadu_si512(xb.qs.as_ptr().add(128 * p + 64).cast());
+                let low =
+                    _mm512_madd_epi16(_mm512_maddubs_epi16(nibbles[2 * p], x_low), weights[2 * p]);
+                let high = _mm512_madd_epi16(
+                    _mm512_maddubs_epi16(nibbles[2 * p + 1], x_high),
+                    weights[2 * p + 1],
+                );
+                sums = _mm512_add_epi32(sums, _mm512_add_epi32(low, high));
+            }
+            *a = _mm512_fmadd_ps(_mm512_cvtepi32_ps(sums), _mm512_set1_ps(wb.d * xb.d), *a);
+            let mins: i32 = wb
+                .mins
+                .iter()
+                .zip(&xb.sums)
+                .map(|(&mn, &sm)| mn as i32 * sm as i32)
+                .sum();
+            *m += wb.dmin * xb.d * mins as f32;
+        }
     }
-    _mm512_reduce_add_ps(acc) - mins_total
+    for ((o, a), m) in out.iter_mut().zip(&acc).zip(&mins_total) {
+        *o = _mm512_reduce_add_ps(*a) - m;
+    }
 }
 
 #[cfg(test)]
@@ -330,16 +420,16 @@ mod tests {
             BlockQ8K::from_float(&x_values, &mut x_ggml);
             let per_row = k / SUPER;
             for j in 0..3 {
+                let (mut portable, mut detected) = ([0f32; 2], [0f32; 2]);
+                rows_dot_portable(&w, j, &x, &mut portable, 2);
+                rows_dot()(&w, j, &x, &mut detected, 2);
                 for r in 0..2 {
                     let want = BlockQ4K::vec_dot(
                         k,
                         &w_ggml[j * per_row..(j + 1) * per_row],
                         &x_ggml[r * per_row..(r + 1) * per_row],
                     );
-                    for (name, got) in [
-                        ("portable", row_dot_portable(&w, j, &x, r)),
-                        ("detected", row_dot()(&w, j, &x, r)),
-                    ] {
+                    for (name, got) in [("portable", portable[r]), ("detected", detected[r])] {
                         assert!(
                             (got - want).abs() <= 1e-5 * want.abs().max(1.0),
                             "{name} k {k} row {j}·{r}: {got} vs candle {want}"
@@ -347,6 +437,29 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn a_rows_result_does_not_depend_on_the_rows_beside_it() {
+        let k = 768;
+        let mut w = Q4KRows::with_width(k);
+        w.push_rows(&values(3 * k, 8));
+        let inputs = values(ROWS * k, 9);
+        let x = Q8KRows::quantize(&inputs, k);
+        // Weight rows 1 and 2 against all the rows, output-major with a stride of ROWS.
+        let mut all = [0f32; 2 * ROWS];
+        rows_dot()(&w, 1, &x, &mut all, ROWS);
+        for rows in 1..=ROWS {
+            let some_x = Q8KRows::quantize(&inputs[..rows * k], k);
+            let mut some = vec![0f32; 2 * rows];
+            rows_dot()(&w, 1, &some_x, &mut some, rows);
+            assert_eq!(some[..rows], all[..rows], "{rows} rows, output 1");
+            assert_eq!(
+                some[rows..],
+                all[ROWS..ROWS + rows],
+                "{rows} rows, output 2"
+            );
         }
     }
 

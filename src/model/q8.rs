@@ -32,19 +32,14 @@ impl Q8Rows {
 
     /// Appends whole rows (`values.len()` a multiple of `k`).
     pub fn push_rows(&mut self, values: &[f32]) {
-        self.qs.reserve(values.len());
-        self.scales.reserve(values.len() / BLOCK);
-        for block in values.chunks_exact(BLOCK) {
-            let max = block.iter().fold(0f32, |m, v| m.max(v.abs()));
-            let scale = max / 127.0;
-            let inverse = if scale > 0.0 { 1.0 / scale } else { 0.0 };
-            self.scales.push(scale);
-            self.qs.extend(
-                block
-                    .iter()
-                    .map(|v| (v * inverse).round().clamp(-127.0, 127.0) as i8),
-            );
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F (checked above); the body is safe code.
+                return unsafe { push_blocks_avx512(self, values) };
+            }
         }
+        push_blocks(self, values)
     }
 
     /// `values` `[rows, k]` quantized.
@@ -82,25 +77,63 @@ impl Q8Rows {
     }
 }
 
-/// `Σ w·x` of row `j` of `w` and row `r` of `x` (same width).
-pub type RowDot = fn(&Q8Rows, usize, &Q8Rows, usize) -> f32;
+/// [`push_blocks`] compiled for AVX-512: the build targets baseline x86-64, where `round` is a
+/// call to libm per value (a batched decode step quantizes ~70 k activations per layer).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn push_blocks_avx512(rows: &mut Q8Rows, values: &[f32]) {
+    push_blocks(rows, values)
+}
 
-/// The fastest row dot product this CPU runs.
-pub fn row_dot() -> RowDot {
+#[inline(always)]
+fn push_blocks(rows: &mut Q8Rows, values: &[f32]) {
+    let start = rows.qs.len();
+    rows.qs.resize(start + values.len(), 0);
+    rows.scales.reserve(values.len() / BLOCK);
+    for (block, qs) in values
+        .chunks_exact(BLOCK)
+        .zip(rows.qs[start..].chunks_exact_mut(BLOCK))
+    {
+        let max = block.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let scale = max / 127.0;
+        let inverse = if scale > 0.0 { 1.0 / scale } else { 0.0 };
+        rows.scales.push(scale);
+        for (q, v) in qs.iter_mut().zip(block) {
+            *q = (v * inverse).round().clamp(-127.0, 127.0) as i8;
+        }
+    }
+}
+
+/// Input rows one call of a [`RowsDot`] multiplies by a weight row at most.
+pub const ROWS: usize = 8;
+
+/// For the weight rows `first..first + n` and every row `r` of `x` (at most [`ROWS`]; same width):
+/// `out[o·stride + r] = Σ w_(first+o)·x_r`, `n = out.len().div_ceil(stride)`. Each weight row is
+/// read once for all the input rows.
+pub type RowsDot = fn(&Q8Rows, usize, &Q8Rows, &mut [f32], usize);
+
+/// The fastest [`RowsDot`] this CPU runs. Every kernel sums a product the same way whatever the
+/// number of rows, so a row's results do not depend on what shares the call.
+pub fn rows_dot() -> RowsDot {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f")
             && std::arch::is_x86_feature_detected!("avx512bw")
         {
-            return row_dot_avx512;
+            return rows_dot_avx512;
         }
     }
-    row_dot_portable
+    rows_dot_portable
 }
 
-fn row_dot_portable(w: &Q8Rows, j: usize, x: &Q8Rows, r: usize) -> f32 {
-    let ((wq, ws), (xq, xs)) = (w.row(j), x.row(r));
-    dot_blocks_portable(wq, ws, xq, xs)
+fn rows_dot_portable(w: &Q8Rows, first: usize, x: &Q8Rows, out: &mut [f32], stride: usize) {
+    for (o, outs) in out.chunks_mut(stride).enumerate() {
+        let (wq, ws) = w.row(first + o);
+        for (r, slot) in outs.iter_mut().take(x.rows()).enumerate() {
+            let (xq, xs) = x.row(r);
+            *slot = dot_blocks_portable(wq, ws, xq, xs);
+        }
+    }
 }
 
 fn dot_blocks_portable(wq: &[i8], ws: &[f32], xq: &[i8], xs: &[f32]) -> f32 {
@@ -115,24 +148,66 @@ fn dot_blocks_portable(wq: &[i8], ws: &[f32], xq: &[i8], xs: &[f32]) -> f32 {
 }
 
 #[cfg(target_arch = "x86_64")]
-fn row_dot_avx512(w: &Q8Rows, j: usize, x: &Q8Rows, r: usize) -> f32 {
-    let ((wq, ws), (xq, xs)) = (w.row(j), x.row(r));
-    // SAFETY: chosen by `row_dot` only when the CPU has AVX-512F and AVX-512BW; the slices are
-    // whole blocks of equal length (`row`), which is all the kernel reads.
-    unsafe { dot_blocks_avx512(wq, ws, xq, xs) }
+fn rows_dot_avx512(w: &Q8Rows, first: usize, x: &Q8Rows, out: &mut [f32], stride: usize) {
+    let (rows, outputs) = (x.rows(), out.len().div_ceil(stride.max(1)));
+    assert!(rows <= ROWS && rows <= stride && w.k == x.k && first + outputs <= w.rows());
+    assert!(outputs == 0 || (outputs - 1) * stride + rows <= out.len());
+    macro_rules! run {
+        ($r:literal) => {
+            // SAFETY: chosen by `rows_dot` only when the CPU has AVX-512F and AVX-512BW; the rows
+            // and the output slots exist (asserted) and the rows hold whole blocks of the same
+            // width, all the kernel reads.
+            unsafe { dot_rows_avx512::<$r>(w, first..first + outputs, x, out, stride) }
+        };
+    }
+    match rows {
+        0 => {}
+        1 => run!(1),
+        2 => run!(2),
+        3 => run!(3),
+        4 => run!(4),
+        5 => run!(5),
+        6 => run!(6),
+        7 => run!(7),
+        _ => run!(8),
+    }
 }
 
 /// Two blocks (64 values) per step: `|w|` (unsigned) times `x` with `w`'s sign (`maddubs`), pairs
-/// summed to 32 bits (`madd`), scaled per block and accumulated in f32.
+/// summed to 32 bits (`madd`), scaled per block and accumulated in f32 — the weight's 64 values
+/// loaded, made absolute and their signs taken once for the `R` input rows.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn dot_blocks_avx512(wq: &[i8], ws: &[f32], xq: &[i8], xs: &[f32]) -> f32 {
+unsafe fn dot_rows_avx512<const R: usize>(
+    w: &Q8Rows,
+    outputs: std::ops::Range<usize>,
+    x: &Q8Rows,
+    out: &mut [f32],
+    stride: usize,
+) {
+    let xs_rows: [(&[i8], &[f32]); R] = std::array::from_fn(|r| x.row(r));
+    for (o, j) in outputs.enumerate() {
+        let (wq, ws) = w.row(j);
+        dot_row_avx512::<R>(wq, ws, &xs_rows, &mut out[o * stride..o * stride + R]);
+    }
+}
+
+/// One weight row of [`dot_rows_avx512`].
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f,avx512bw")]
+unsafe fn dot_row_avx512<const R: usize>(
+    wq: &[i8],
+    ws: &[f32],
+    xs_rows: &[(&[i8], &[f32]); R],
+    out: &mut [f32],
+) {
     use std::arch::x86_64::*;
     let blocks = ws.len();
     let pairs = blocks / 2;
     let ones = _mm512_set1_epi16(1);
     let zero = _mm512_setzero_si512();
-    let mut acc = _mm512_setzero_ps();
+    let mut acc = [_mm512_setzero_ps(); R];
     for p in 0..pairs {
         // Past the row's end too (the next rows follow): a prefetch never faults.
         _mm_prefetch::<_MM_HINT_T0>(wq.as_ptr().wrapping_add(p * 2 * BLOCK + PREFETCH_BYTES));
@@ -141,26 +216,36 @@ unsafe fn dot_blocks_avx512(wq: &[i8], ws: &[f32], xq: &[i8], xs: &[f32]) -> f32
                 .wrapping_add(2 * p + PREFETCH_BYTES / BLOCK)
                 .cast(),
         );
-        let w = _mm512_loadu_si512(wq.as_ptr().add(p * 2 * BLOCK).cast());
-        let x = _mm512_loadu_si512(xq.as_ptr().add(p * 2 * BLOCK).cast());
-        let negative = _mm512_movepi8_mask(w);
-        let x_signed = _mm512_mask_sub_epi8(x, negative, zero, x);
-        let pairs16 = _mm512_maddubs_epi16(_mm512_abs_epi8(w), x_signed);
-        let sums = _mm512_cvtepi32_ps(_mm512_madd_epi16(pairs16, ones));
+        let wv = _mm512_loadu_si512(wq.as_ptr().add(p * 2 * BLOCK).cast());
+        let negative = _mm512_movepi8_mask(wv);
+        let magnitude = _mm512_abs_epi8(wv);
         // Lanes 0–7 hold the first block's sums, 8–15 the second's.
-        let scale = _mm512_mask_blend_ps(
+        let w_scale = _mm512_mask_blend_ps(
             0xFF00,
-            _mm512_set1_ps(ws[2 * p] * xs[2 * p]),
-            _mm512_set1_ps(ws[2 * p + 1] * xs[2 * p + 1]),
+            _mm512_set1_ps(ws[2 * p]),
+            _mm512_set1_ps(ws[2 * p + 1]),
         );
-        acc = _mm512_fmadd_ps(sums, scale, acc);
+        for (a, (xq, xs)) in acc.iter_mut().zip(xs_rows) {
+            let xv = _mm512_loadu_si512(xq.as_ptr().add(p * 2 * BLOCK).cast());
+            let x_signed = _mm512_mask_sub_epi8(xv, negative, zero, xv);
+            let pairs16 = _mm512_maddubs_epi16(magnitude, x_signed);
+            let sums = _mm512_cvtepi32_ps(_mm512_madd_epi16(pairs16, ones));
+            let x_scale = _mm512_mask_blend_ps(
+                0xFF00,
+                _mm512_set1_ps(xs[2 * p]),
+                _mm512_set1_ps(xs[2 * p + 1]),
+            );
+            *a = _mm512_fmadd_ps(sums, _mm512_mul_ps(w_scale, x_scale), *a);
+        }
     }
-    let mut total = _mm512_reduce_add_ps(acc);
-    if blocks % 2 == 1 {
-        let b = blocks - 1;
-        total += dot_blocks_portable(&wq[b * BLOCK..], &ws[b..], &xq[b * BLOCK..], &xs[b..]);
+    for (o, (a, (xq, xs))) in out.iter_mut().zip(acc.iter().zip(xs_rows)) {
+        let mut total = _mm512_reduce_add_ps(*a);
+        if blocks % 2 == 1 {
+            let b = blocks - 1;
+            total += dot_blocks_portable(&wq[b * BLOCK..], &ws[b..], &xq[b * BLOCK..], &xs[b..]);
+        }
+        *o = total;
     }
-    total
 }
 
 #[cfg(test)]
@@ -187,15 +272,45 @@ pub(crate) mod tests {
             let w = Q8Rows::quantize(&w_values, k);
             let x = Q8Rows::quantize(&values(2 * k, 2), k);
             for j in 0..3 {
+                let (mut want, mut got) = ([0f32; 2], [0f32; 2]);
+                rows_dot_portable(&w, j, &x, &mut want, 2);
+                rows_dot()(&w, j, &x, &mut got, 2);
                 for r in 0..2 {
-                    let want = row_dot_portable(&w, j, &x, r);
-                    let got = row_dot()(&w, j, &x, r);
                     assert!(
-                        (got - want).abs() <= 1e-4 * want.abs().max(1.0),
-                        "k {k} row {j}·{r}: {got} vs {want}"
+                        (got[r] - want[r]).abs() <= 1e-4 * want[r].abs().max(1.0),
+                        "k {k} row {j}·{r}: {} vs {}",
+                        got[r],
+                        want[r]
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn a_rows_result_does_not_depend_on_the_rows_beside_it() {
+        let k = 1056; // an odd number of blocks
+        let inputs = values(ROWS * k, 5);
+        let w = Q8Rows::quantize(&values(3 * k, 4), k);
+        let x = Q8Rows::quantize(&inputs, k);
+        // Weight rows 1 and 2 against all the rows, output-major with a stride of ROWS.
+        let mut all = [0f32; 2 * ROWS];
+        rows_dot()(&w, 1, &x, &mut all, ROWS);
+        for rows in 1..=ROWS {
+            let some_x = Q8Rows::quantize(&inputs[..rows * k], k);
+            let mut some = vec![0f32; 2 * rows];
+            rows_dot()(&w, 1, &some_x, &mut some, rows);
+            assert_eq!(some[..rows], all[..rows], "{rows} rows, output 1");
+            assert_eq!(
+                some[rows..],
+                all[ROWS..ROWS + rows],
+                "{rows} rows, output 2"
+            );
+        }
+        let mut portable = [0f32; 2 * ROWS];
+        rows_dot_portable(&w, 1, &x, &mut portable, ROWS);
+        for (got, want) in all.iter().zip(&portable) {
+            assert!((got - want).abs() <= 1e-4 * want.abs().max(1.0));
         }
     }
 
