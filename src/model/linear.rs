@@ -293,34 +293,51 @@ fn quantize_weight_q8(weight: &Tensor) -> Result<Q8Rows> {
     Ok(rows)
 }
 
-/// `x [rows, k] · Wᵀ` for `W` in our q8 layout: the inputs quantized once (in groups of
-/// `q8::ROWS`), each weight row read once per group of inputs.
+/// `x [rows, k] · Wᵀ` for `W` in our q8 layout.
 fn q8_matmul(x: &[f32], w: &Q8Rows, n: usize, k: usize) -> Vec<f32> {
-    let groups: Vec<Q8Rows> = x
-        .chunks(q8::ROWS * k)
-        .map(|rows| Q8Rows::quantize(rows, k))
-        .collect();
     let dot = q8::rows_dot();
-    let rows = x.len() / k.max(1);
-    by_output_tasks(rows, n, |first, out| {
-        for (g, group) in groups.iter().enumerate() {
-            dot(w, first, group, &mut out[g * q8::ROWS..], rows);
-        }
-    })
+    grouped_matmul(
+        x,
+        n,
+        k,
+        q8::ROWS,
+        Q8Rows::quantize,
+        |first, group, out, stride| dot(w, first, group, out, stride),
+    )
 }
 
-/// `x [rows, k] · Wᵀ` for `W` in Q4_K: the inputs quantized once to 8 bits (q8_K, in groups of
-/// `q4k::ROWS`), each weight row read and unpacked once per group of inputs.
+/// `x [rows, k] · Wᵀ` for `W` in Q4_K (the inputs in 8 bits, q8_K).
 fn q4k_matmul(x: &[f32], w: &Q4KRows, n: usize, k: usize) -> Vec<f32> {
-    let groups: Vec<Q8KRows> = x
-        .chunks(q4k::ROWS * k)
-        .map(|rows| Q8KRows::quantize(rows, k))
-        .collect();
     let dot = q4k::rows_dot();
+    grouped_matmul(
+        x,
+        n,
+        k,
+        q4k::ROWS,
+        Q8KRows::quantize,
+        |first, group, out, stride| dot(w, first, group, out, stride),
+    )
+}
+
+/// A quantized product: the inputs quantized once, in groups of `group_rows`, and each task's
+/// weight rows multiplied by every group (`dot(first, group, out, stride)` fills
+/// `out[o·stride + r]`), so that a weight row is read once per group of inputs.
+fn grouped_matmul<X: Sync>(
+    x: &[f32],
+    n: usize,
+    k: usize,
+    group_rows: usize,
+    quantize: impl Fn(&[f32], usize) -> X,
+    dot: impl Fn(usize, &X, &mut [f32], usize) + Sync,
+) -> Vec<f32> {
+    let groups: Vec<X> = x
+        .chunks((group_rows * k).max(1))
+        .map(|rows| quantize(rows, k))
+        .collect();
     let rows = x.len() / k.max(1);
     by_output_tasks(rows, n, |first, out| {
         for (g, group) in groups.iter().enumerate() {
-            dot(w, first, group, &mut out[g * q4k::ROWS..], rows);
+            dot(first, group, &mut out[g * group_rows..], rows);
         }
     })
 }
