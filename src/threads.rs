@@ -2,7 +2,7 @@
 //! (`model::linear`, `model::gemm`) and candle's CPU ops split their work over.
 //!
 //! Two costs of using that pool naively, both measured on the mid decoder (q4k, 2 cores, one
-//! decode step; benches/RESULTS.md, "Decode on the pool"):
+//! decode step; benches/RESULTS.md, "Decode on the compute pool, …"):
 //! - a parallel loop started by a thread outside the pool hands its work to the pool and sleeps on
 //!   a condition variable until it is done. A decode step runs about a hundred such loops (every
 //!   product, every attention matmul), and on a small machine the wake-ups cost as much as the

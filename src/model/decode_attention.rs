@@ -3,7 +3,7 @@
 //! The general path (`model::attention::attend`) makes four candle ops of it: the scores' matmul, a
 //! softmax into a fresh buffer, a contiguous copy of the whole cached `V` (the cache is a strided
 //! view of a larger buffer) and the second matmul. At eight sequences per step that was ~11 % of
-//! the server's samples on the mid thinker for ~1 % of its arithmetic (benches/RESULTS.md). Here
+//! the server's samples on the mid thinker for ~2 % of its arithmetic (benches/RESULTS.md). Here
 //! each head reads its kv group's keys and values where the cache holds them, once.
 //!
 //! The op order is the general path's: scores `q·k` then scaled, softmax as candle's
