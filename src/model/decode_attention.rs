@@ -13,9 +13,9 @@
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-/// Keys × heads from which the heads are split over threads (below, a step's attention is a few
-/// microseconds and a parallel loop costs more than it saves).
-const PARALLEL_SCORES: usize = 1 << 14;
+/// Keys × heads from which the heads are split over threads (below, a layer's attention is a few
+/// microseconds and a parallel loop costs more than it saves; 16 heads over 128 keys is ~10 µs).
+const PARALLEL_SCORES: usize = 1 << 11;
 
 /// `q` `[1, heads, 1, d]` against `k`, `v` `[1, kv_heads, total, d]` (a cache view: rows of `d`
 /// contiguous), the query heads of kv group `g` being `g·n_rep .. (g+1)·n_rep`. `None` where the
@@ -188,7 +188,13 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         .zip(chunks_b.remainder())
         .map(|(x, y)| x * y)
         .sum();
-    lanes.iter().sum::<f32>() + tail
+    // Halving, not lane after lane: a serial sum of 16 lanes per key cost more than the products.
+    for width in [8, 4, 2, 1] {
+        for i in 0..width {
+            lanes[i] += lanes[i + width];
+        }
+    }
+    lanes[0] + tail
 }
 
 /// candle's `softmax_last_dim` on one row, in place.
