@@ -69,6 +69,7 @@ fn group_rows(rows: usize, n: usize, k: usize) -> usize {
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::*;
+    use crate::model::row_tiles::for_row_count;
     use seq_macro::seq;
     use std::arch::x86_64::*;
 
@@ -118,21 +119,7 @@ mod avx512 {
     ) {
         let xp = x.as_ptr().add(r0 * k);
         let op = out.0.add(r0 * n);
-        macro_rules! run {
-            ($r:literal) => {
-                rows_of::<$r>(w, xp, k, n, first, last, op)
-            };
-        }
-        match r1 - r0 {
-            1 => run!(1),
-            2 => run!(2),
-            3 => run!(3),
-            4 => run!(4),
-            5 => run!(5),
-            6 => run!(6),
-            7 => run!(7),
-            _ => run!(8),
-        }
+        for_row_count!(r1 - r0, R => rows_of::<R>(w, xp, k, n, first, last, op))
     }
 
     /// Weight rows `first..last` against `R` input rows at `xp`, in sub-groups of [`SUB`] rows

@@ -12,6 +12,7 @@ pub mod q4k;
 pub mod q8;
 pub mod quant;
 pub mod rope;
+pub mod row_tiles;
 pub mod text;
 pub mod thinker;
 pub mod vision_encoder;

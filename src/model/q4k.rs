@@ -7,6 +7,9 @@
 //! and the activations are stored in the order the 4-bit nibbles come out of a 64-byte load, so
 //! an AVX-512BW step multiplies 64 values with no shuffles (VNNI not used); portable fallback.
 
+#[cfg(target_arch = "x86_64")]
+use super::row_tiles::{for_row_count, task_outputs};
+
 use candle_core::quantized::k_quants::{BlockQ4K, GgmlType};
 
 /// How far ahead of the super-block being multiplied its weights are prefetched into L1. Without
@@ -269,28 +272,18 @@ fn rows_dot_portable(w: &Q4KRows, first: usize, x: &Q8KRows, out: &mut [f32], st
 
 #[cfg(target_arch = "x86_64")]
 fn rows_dot_avx512(w: &Q4KRows, first: usize, x: &Q8KRows, out: &mut [f32], stride: usize) {
-    let (rows, outputs) = (x.rows(), out.len().div_ceil(stride.max(1)));
-    assert!(rows <= ROWS && rows <= stride && w.k == x.k && first + outputs <= w.rows());
-    assert!(outputs == 0 || (outputs - 1) * stride + rows <= out.len());
-    macro_rules! run {
-        ($r:literal) => {
-            // SAFETY: chosen by `rows_dot` only when the CPU has AVX-512F and AVX-512BW; the rows
-            // and the output slots exist (asserted) and the rows hold whole blocks of the same
-            // width, all the kernel reads.
-            unsafe { dot_rows_avx512::<$r>(w, first..first + outputs, x, out, stride) }
-        };
+    assert_eq!(w.k, x.k);
+    let rows = x.rows();
+    let outputs = task_outputs(rows, ROWS, first, w.rows(), out.len(), stride);
+    if rows == 0 {
+        return;
     }
-    match rows {
-        0 => {}
-        1 => run!(1),
-        2 => run!(2),
-        3 => run!(3),
-        4 => run!(4),
-        5 => run!(5),
-        6 => run!(6),
-        7 => run!(7),
-        _ => run!(8),
-    }
+    // SAFETY: chosen by `rows_dot` only when the CPU has AVX-512F and AVX-512BW; the rows and the
+    // output slots exist (`task_outputs`) and the rows hold whole blocks of the same width, all the
+    // kernel reads.
+    for_row_count!(rows, R => unsafe {
+        dot_rows_avx512::<R>(w, first..first + outputs, x, out, stride)
+    })
 }
 
 /// Per super-block, two steps of 128 values: one 64-byte load of nibbles gives sub-blocks

@@ -3,6 +3,9 @@
 //! kernel is AVX2 (32 weights per multiply); this one uses AVX-512BW where the CPU has it (64 per
 //! multiply; VNNI not used), with a portable fallback.
 
+#[cfg(target_arch = "x86_64")]
+use super::row_tiles::{for_row_count, task_outputs};
+
 /// Values per block.
 pub const BLOCK: usize = 32;
 /// How far ahead of the block pair being multiplied its weights (and their scales, as far ahead in
@@ -149,28 +152,18 @@ fn dot_blocks_portable(wq: &[i8], ws: &[f32], xq: &[i8], xs: &[f32]) -> f32 {
 
 #[cfg(target_arch = "x86_64")]
 fn rows_dot_avx512(w: &Q8Rows, first: usize, x: &Q8Rows, out: &mut [f32], stride: usize) {
-    let (rows, outputs) = (x.rows(), out.len().div_ceil(stride.max(1)));
-    assert!(rows <= ROWS && rows <= stride && w.k == x.k && first + outputs <= w.rows());
-    assert!(outputs == 0 || (outputs - 1) * stride + rows <= out.len());
-    macro_rules! run {
-        ($r:literal) => {
-            // SAFETY: chosen by `rows_dot` only when the CPU has AVX-512F and AVX-512BW; the rows
-            // and the output slots exist (asserted) and the rows hold whole blocks of the same
-            // width, all the kernel reads.
-            unsafe { dot_rows_avx512::<$r>(w, first..first + outputs, x, out, stride) }
-        };
+    assert_eq!(w.k, x.k);
+    let rows = x.rows();
+    let outputs = task_outputs(rows, ROWS, first, w.rows(), out.len(), stride);
+    if rows == 0 {
+        return;
     }
-    match rows {
-        0 => {}
-        1 => run!(1),
-        2 => run!(2),
-        3 => run!(3),
-        4 => run!(4),
-        5 => run!(5),
-        6 => run!(6),
-        7 => run!(7),
-        _ => run!(8),
-    }
+    // SAFETY: chosen by `rows_dot` only when the CPU has AVX-512F and AVX-512BW; the rows and the
+    // output slots exist (`task_outputs`) and the rows hold whole blocks of the same width, all the
+    // kernel reads.
+    for_row_count!(rows, R => unsafe {
+        dot_rows_avx512::<R>(w, first..first + outputs, x, out, stride)
+    })
 }
 
 /// Two blocks (64 values) per step: `|w|` (unsigned) times `x` with `w`'s sign (`maddubs`), pairs
