@@ -14,6 +14,7 @@ mod mid;
 use mid::median;
 
 fn main() {
+    echovla::threads::init();
     let reps: usize = std::env::args()
         .skip(1)
         .find_map(|a| a.parse().ok())
@@ -24,19 +25,37 @@ fn main() {
     let x = Tensor::randn(0f32, 1.0, (m, k), &dev).expect("x");
     let w = Tensor::randn(0f32, 0.02, (n, k), &dev).expect("w");
     let wt = w.t().expect("t");
-    let times: Vec<f64> = (0..reps)
-        .map(|_| {
-            let t = Instant::now();
-            std::hint::black_box(x.matmul(&wt).expect("matmul"));
-            t.elapsed().as_secs_f64()
-        })
-        .collect();
-    let s = median(times);
-    println!(
-        "matmul {m}x{k} · {k}x{n}: {:.2} ms, {:.1} GFLOP/s",
-        s * 1e3,
-        2.0 * (m * k * n) as f64 / s / 1e9
-    );
+    let flops = 2.0 * (m * k * n) as f64;
+    let report = |name: &str, f: &dyn Fn()| {
+        let times: Vec<f64> = (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect();
+        let best = times.iter().copied().fold(f64::INFINITY, f64::min);
+        let s = median(times);
+        println!(
+            "{name} {m}x{k} · {k}x{n}: {:.2} ms, {:.1} GFLOP/s (best {:.1})",
+            s * 1e3,
+            flops / s / 1e9,
+            flops / best / 1e9
+        );
+    };
+    report("candle matmul", &|| {
+        std::hint::black_box(x.matmul(&wt).expect("matmul"));
+    });
+    let xs: Vec<f32> = x.flatten_all().and_then(|t| t.to_vec1()).expect("x");
+    let ws: Vec<f32> = w.flatten_all().and_then(|t| t.to_vec1()).expect("w");
+    echovla::threads::on_pool(|| {
+        report("model::gemm", &|| {
+            std::hint::black_box(echovla::model::gemm::matmul_t(&xs, &ws, n, k));
+        });
+        report("model::packed_gemm", &|| {
+            std::hint::black_box(echovla::model::packed_gemm::matmul_t(&xs, &ws, n, k));
+        });
+    });
 
     let pipeline = mid::mid_pipeline().expect("mid model");
     let text = &pipeline.thinker.text;
@@ -50,12 +69,14 @@ fn main() {
         .map(|_| {
             let mut cache = text.new_cache();
             let t = Instant::now();
-            std::hint::black_box(
-                pipeline
-                    .thinker
-                    .prefill(&embeds, &positions, &mut cache)
-                    .expect("prefill"),
-            );
+            echovla::threads::on_pool(|| {
+                std::hint::black_box(
+                    pipeline
+                        .thinker
+                        .prefill(&embeds, &positions, &mut cache)
+                        .expect("prefill"),
+                );
+            });
             t.elapsed().as_secs_f64()
         })
         .collect();

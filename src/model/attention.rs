@@ -1,5 +1,6 @@
-//! Causal self-attention of the text decoder with memory linear in the prompt (a decode step's single
-//! query takes the fused `model::decode_attention` on the CPU).
+//! Causal self-attention of the text decoder with memory linear in the prompt (on the CPU a decode
+//! step's single query takes the fused `model::decode_attention`, several queries
+//! `model::prompt_attention`).
 //!
 //! Transformers' eager path (and this decoder before) builds the whole `[heads, L, L]` score matrix and
 //! an `[L, L]` mask: a 65 k-token prompt needs tens of GB. Here the queries go in chunks whose score
@@ -8,14 +9,16 @@
 //! the query heads of a kv group rather than copied per head. Masked keys contribute exact zeros, so a
 //! chunk's rows equal the unchunked ones up to the summation order of the products.
 //!
-//! A prompt whose scores fit the budget in one piece takes the eager op order unchanged (mask, candle's
-//! softmax). Longer ones use the causal in-place softmax of `fast_softmax` on the CPU, which skips the
-//! masked keys instead of adding −∞ to them (Cephes `expf`, ≈1 ulp from libm's).
+//! On the CPU without AVX-512 the scores are scaled and normalised by the causal in-place softmax of `fast_softmax`,
+//! which skips the masked keys instead of adding −∞ to them (Cephes `expf`, ≈1 ulp from libm's):
+//! no mask is built and the score tensor is not copied. Other devices take the eager op order
+//! (scale, additive mask, candle's softmax).
 
 use candle_core::{Device, Result, Tensor};
 
 use super::decode_attention::decode_attention;
 use super::fast_softmax::{causal_softmax_last_dim, supports_in_place};
+use super::prompt_attention::prompt_attention;
 
 /// Largest attention-score tensor (elements) computed at once: 32 MiB of f32. The softmax and the
 /// masked copy make the transient about three times that.
@@ -49,7 +52,7 @@ pub(crate) fn causal_attention_general(
     let offset = total - l;
     let chunk = query_chunk(b * heads, total, l);
     if chunk == l {
-        return attend(q, k, v, offset, n_rep, Softmax::Masked);
+        return attend(q, k, v, offset, n_rep);
     }
     let mut parts = Vec::with_capacity(l.div_ceil(chunk));
     for start in (0..l).step_by(chunk) {
@@ -62,7 +65,6 @@ pub(crate) fn causal_attention_general(
             &v.narrow(2, 0, keys)?,
             offset + start,
             n_rep,
-            Softmax::Causal,
         )?);
     }
     Tensor::cat(&parts, 2)
@@ -73,24 +75,22 @@ fn query_chunk(score_rows_per_query: usize, keys: usize, l: usize) -> usize {
     (SCORE_BUDGET / (score_rows_per_query * keys).max(1)).clamp(1, l.max(1))
 }
 
-/// How a chunk's scores are normalised.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Softmax {
-    /// Additive −∞ mask, then candle's softmax: the eager reference's op order.
-    Masked,
-    /// The in-place causal softmax where the device has one, else as `Masked`.
-    Causal,
+/// One chunk: `q` `[b, heads, rows, d]` at positions `offset..offset+rows` against `k`/`v`
+/// `[b, kv, offset+rows, d]`. On an AVX-512 CPU the fused `model::prompt_attention`.
+fn attend(q: &Tensor, k: &Tensor, v: &Tensor, offset: usize, n_rep: usize) -> Result<Tensor> {
+    if let Some(out) = prompt_attention(q, k, v, offset, n_rep) {
+        return out;
+    }
+    attend_by_candle(q, k, v, offset, n_rep)
 }
 
-/// One chunk: `q` `[b, heads, rows, d]` at positions `offset..offset+rows` against `k`/`v`
-/// `[b, kv, offset+rows, d]`.
-fn attend(
+/// [`attend`] by candle ops, on any device.
+pub(crate) fn attend_by_candle(
     q: &Tensor,
     k: &Tensor,
     v: &Tensor,
     offset: usize,
     n_rep: usize,
-    softmax: Softmax,
 ) -> Result<Tensor> {
     let (b, heads, rows, d) = q.dims4()?;
     let kv_heads = heads / n_rep;
@@ -98,14 +98,15 @@ fn attend(
     // so they become n_rep·rows rows against that group's keys.
     let q = q.contiguous()?.reshape((b, kv_heads, n_rep * rows, d))?;
     let scale = 1.0 / (d as f64).sqrt();
-    let att = (q.matmul(&k.t()?)? * scale)?;
-    let att = if softmax == Softmax::Causal && supports_in_place(&att) {
-        causal_softmax_last_dim(att, offset + 1, rows)?
+    let att = q.matmul(&k.t()?)?;
+    let att = if supports_in_place(&att) {
+        causal_softmax_last_dim(att, scale as f32, offset + 1, rows)?
     } else if rows > 1 {
+        let att = (att * scale)?;
         let mask = causal_mask(rows, offset, n_rep, q.device())?;
         candle_nn::ops::softmax_last_dim(&att.broadcast_add(&mask)?)?
     } else {
-        candle_nn::ops::softmax_last_dim(&att)?
+        candle_nn::ops::softmax_last_dim(&(att * scale)?)?
     };
     let out = att.matmul(&v.contiguous()?)?; // [b, kv, n_rep·rows, d]
     out.reshape((b, heads, rows, d))

@@ -9,8 +9,9 @@
 //! and `proj` map them to the text width.
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Activation, Conv1d, Conv1dConfig, LayerNorm, Linear, VarBuilder};
+use candle_nn::{Activation, Conv1d, Conv1dConfig, LayerNorm, VarBuilder};
 
+use super::linear::{linear, linear_no_bias, Linear};
 use crate::config::AudioConfig;
 
 /// Audio encoder LayerNorm epsilon (torch's `nn.LayerNorm` default).
@@ -81,7 +82,7 @@ impl AudioEncoder {
             .collect::<candle_core::Result<Vec<_>>>()
             .map_err(w)?;
         let ln_post = candle_nn::layer_norm(d, LAYER_NORM_EPS, vb.pp("ln_post")).map_err(w)?;
-        let proj = candle_nn::linear(d, cfg.output_dim, vb.pp("proj")).map_err(w)?;
+        let proj = linear(d, cfg.output_dim, vb.pp("proj")).map_err(w)?;
         let positions = sinusoids(cfg.n_window, d, vb.device())
             .and_then(|p| p.to_dtype(vb.dtype()))
             .map_err(w)?;
@@ -350,8 +351,8 @@ impl EncoderLayer {
                 LAYER_NORM_EPS,
                 vb.pp("self_attn_layer_norm"),
             )?,
-            fc1: candle_nn::linear(d, cfg.encoder_ffn_dim, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(cfg.encoder_ffn_dim, d, vb.pp("fc2"))?,
+            fc1: linear(d, cfg.encoder_ffn_dim, vb.pp("fc1"))?,
+            fc2: linear(cfg.encoder_ffn_dim, d, vb.pp("fc2"))?,
             final_layer_norm: candle_nn::layer_norm(d, LAYER_NORM_EPS, vb.pp("final_layer_norm"))?,
             activation,
         })
@@ -385,10 +386,10 @@ impl ChunkedAttention {
     fn new(cfg: &AudioConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let d = cfg.d_model;
         Ok(Self {
-            q_proj: candle_nn::linear(d, d, vb.pp("q_proj"))?,
-            k_proj: candle_nn::linear_no_bias(d, d, vb.pp("k_proj"))?,
-            v_proj: candle_nn::linear(d, d, vb.pp("v_proj"))?,
-            out_proj: candle_nn::linear(d, d, vb.pp("out_proj"))?,
+            q_proj: linear(d, d, vb.pp("q_proj"))?,
+            k_proj: linear_no_bias(d, d, vb.pp("k_proj"))?,
+            v_proj: linear(d, d, vb.pp("v_proj"))?,
+            out_proj: linear(d, d, vb.pp("out_proj"))?,
             heads: cfg.encoder_attention_heads,
             head_dim: cfg.head_dim(),
         })

@@ -46,35 +46,50 @@ struct DecodeAttention {
     scale: f64,
 }
 
-/// A `[1, heads, rows, d]` operand: its data, the start of head 0, the step between heads and
-/// between rows.
-struct Operand<'a> {
-    data: &'a [f32],
-    start: usize,
-    head_stride: usize,
-    row_stride: usize,
+/// A `[b, heads, rows, d]` operand (rows of `d` contiguous): its data, the start of sequence 0's
+/// head 0, the steps between sequences, heads and rows. Also `model::prompt_attention`'s.
+pub(super) struct Operand<'a> {
+    pub(super) data: &'a [f32],
+    pub(super) start: usize,
+    pub(super) batch_stride: usize,
+    pub(super) head_stride: usize,
+    pub(super) row_stride: usize,
 }
 
 impl<'a> Operand<'a> {
-    fn new(storage: &'a CpuStorage, layout: &Layout, name: &str) -> Result<Self> {
+    pub(super) fn new(
+        storage: &'a CpuStorage,
+        layout: &Layout,
+        op: &str,
+        name: &str,
+    ) -> Result<Self> {
         let CpuStorage::F32(data) = storage else {
-            candle_core::bail!("decode attention: {name} is not f32")
+            candle_core::bail!("{op}: {name} is not f32")
         };
         let stride = layout.stride();
         if stride.len() != 4 || stride[3] != 1 {
-            candle_core::bail!("decode attention: {name} has strides {stride:?}")
+            candle_core::bail!("{op}: {name} has strides {stride:?}")
         }
         Ok(Self {
             data,
             start: layout.start_offset(),
+            batch_stride: stride[0],
             head_stride: stride[1],
             row_stride: stride[2],
         })
     }
 
-    /// Row `row` of head `head` (`d` values).
+    /// Row `row` of head `head` of sequence 0 (`d` values).
     fn row(&self, head: usize, row: usize, d: usize) -> &'a [f32] {
-        let at = self.start + head * self.head_stride + row * self.row_stride;
+        self.row_in(0, head, row, d)
+    }
+
+    /// Row `row` of head `head` of sequence `batch` (`d` values).
+    pub(super) fn row_in(&self, batch: usize, head: usize, row: usize, d: usize) -> &'a [f32] {
+        let at = self.start
+            + batch * self.batch_stride
+            + head * self.head_stride
+            + row * self.row_stride;
         &self.data[at..at + d]
     }
 }
@@ -102,9 +117,9 @@ impl CustomOp3 for DecodeAttention {
                 v_layout.shape()
             )
         }
-        let q = Operand::new(q_storage, q_layout, "q")?;
-        let k = Operand::new(k_storage, k_layout, "k")?;
-        let v = Operand::new(v_storage, v_layout, "v")?;
+        let q = Operand::new(q_storage, q_layout, self.name(), "q")?;
+        let k = Operand::new(k_storage, k_layout, self.name(), "k")?;
+        let v = Operand::new(v_storage, v_layout, self.name(), "v")?;
         let mut out = vec![0f32; heads * d];
         let head = |h: usize, out: &mut [f32]| {
             let g = h / self.n_rep;

@@ -22,17 +22,19 @@ pub fn supports_in_place(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == DType::F32 && x.is_contiguous()
 }
 
-/// Causal softmax(x) along the last dimension of attention scores, in place (see
-/// [`supports_in_place`]): row r (counted over all leading dimensions) is query `r % rows_per_group`
+/// Causal softmax(x · scale) along the last dimension of attention scores, in place (see
+/// [`supports_in_place`]; the scale is the product candle's `affine` would apply first): row r (counted over all leading dimensions) is query `r % rows_per_group`
 /// of a chunk whose first query sees `first_visible` keys; each query sees one more key than the one
 /// before. The visible keys get the softmax, the rest exact zeros, as an additive −∞ mask would
 /// give, without building the mask.
 pub fn causal_softmax_last_dim(
     x: Tensor,
+    scale: f32,
     first_visible: usize,
     rows_per_group: usize,
 ) -> Result<Tensor> {
     x.inplace_op1(&CausalSoftmaxInPlace {
+        scale,
         first_visible,
         rows_per_group: rows_per_group.max(1),
     })?;
@@ -54,6 +56,7 @@ impl candle_core::InplaceOp1 for SoftmaxInPlace {
 }
 
 struct CausalSoftmaxInPlace {
+    scale: f32,
     first_visible: usize,
     rows_per_group: usize,
 }
@@ -65,16 +68,38 @@ impl candle_core::InplaceOp1 for CausalSoftmaxInPlace {
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> Result<()> {
         let (data, row) = rows_of(storage, layout, self.name())?;
-        data.par_chunks_mut(row)
-            .enumerate()
-            .for_each(|(r, values)| {
-                let visible = (self.first_visible + r % self.rows_per_group).min(row);
-                let (seen, hidden) = values.split_at_mut(visible);
-                softmax_row(seen);
-                hidden.fill(0.0);
-            });
+        causal_softmax_rows(
+            data,
+            row,
+            self.scale,
+            self.first_visible,
+            self.rows_per_group,
+        );
         Ok(())
     }
+}
+
+/// [`causal_softmax_last_dim`] on raw scores: rows of `keys` values, in place.
+pub fn causal_softmax_rows(
+    scores: &mut [f32],
+    keys: usize,
+    scale: f32,
+    first_visible: usize,
+    rows_per_group: usize,
+) {
+    let rows_per_group = rows_per_group.max(1);
+    scores
+        .par_chunks_mut(keys.max(1))
+        .enumerate()
+        .for_each(|(r, values)| {
+            let visible = (first_visible + r % rows_per_group).min(values.len());
+            let (seen, hidden) = values.split_at_mut(visible);
+            if scale != 1.0 {
+                seen.iter_mut().for_each(|x| *x *= scale);
+            }
+            softmax_row(seen);
+            hidden.fill(0.0);
+        });
 }
 
 /// The contiguous f32 data of a tensor and its row length (the last dimension).
@@ -165,8 +190,9 @@ mod tests {
             })
             .collect();
         let mask = Tensor::from_vec(mask, (2, rows, keys), &Device::Cpu).unwrap();
-        let expected = candle_nn::ops::softmax_last_dim(&(&x + mask).unwrap()).unwrap();
-        let got = causal_softmax_last_dim(x.copy().unwrap(), 5, rows).unwrap();
+        let scaled = (&x * 0.125).unwrap();
+        let expected = candle_nn::ops::softmax_last_dim(&(&scaled + mask).unwrap()).unwrap();
+        let got = causal_softmax_last_dim(x.copy().unwrap(), 0.125, 5, rows).unwrap();
         let err = crate::tensor_util::rel_l2(&got, &expected).unwrap();
         assert!(err < 1e-6, "{err}");
         let got: Vec<f32> = got.flatten_all().unwrap().to_vec1().unwrap();

@@ -15,6 +15,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Module, Result, 
 use rayon::prelude::*;
 
 use super::gemm;
+use super::packed_gemm;
 use super::q4k::{self, Q4KRows, Q8KRows};
 use super::q8::{self, Q8Rows};
 use super::quant::Quant;
@@ -23,7 +24,7 @@ use super::quant::Quant;
 /// `--max-batch-size`); each weight row is read once for all of them.
 pub const GEMV_MAX_ROWS: usize = 8;
 /// Up to this many input rows take `model::gemm` on AVX-512 (a batched decode step, a short prefill
-/// chunk); a longer prefill runs faster on candle's packed GEMM.
+/// chunk); a longer prefill runs faster on `model::packed_gemm`.
 pub const GEMM_MAX_ROWS: usize = 128;
 /// Outputs per parallel task: a few hundred KB of weights, enough to amortise the scheduling.
 const OUTPUTS_PER_TASK: usize = 64;
@@ -74,6 +75,11 @@ enum CpuBlocks {
 }
 
 impl Linear {
+    /// A layer of `weight [out, in]` and `bias [out]`.
+    pub fn from_weight(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self::new(candle_nn::Linear::new(weight, bias))
+    }
+
     pub fn new(inner: candle_nn::Linear) -> Self {
         let w = inner.weight();
         let gemv = matches!(w.device(), Device::Cpu)
@@ -152,10 +158,9 @@ impl Module for Linear {
             }
         };
         let rows = x.elem_count() / x.dim(candle_core::D::Minus1)?.max(1);
-        // On AVX-512 up to GEMM_MAX_ROWS rows take `model::gemm` (batch-invariant; faster than
-        // candle's GEMM up to ~128 rows, slower beyond, benches/RESULTS.md); elsewhere only a few
-        // rows take the GEMV.
-        let ours = rows <= GEMV_MAX_ROWS || (rows <= GEMM_MAX_ROWS && gemm::available());
+        // On AVX-512 every row count takes our kernels (`product`); elsewhere only a few rows take
+        // the GEMV.
+        let ours = rows <= GEMV_MAX_ROWS || gemm::available();
         if !(gemv && x.dtype() == DType::F32 && ours) {
             return inner.forward(x);
         }
@@ -212,13 +217,29 @@ impl CustomOp2 for Gemv {
             candle_core::bail!("gemv-f32: input {:?} against weight [{n}, {k}]", x_dims)
         }
         let (x, w) = (&x[x0..x1], &w[w0..w1]);
-        let out = gemm::matmul_t(x, w, n, k).unwrap_or_else(|| gemv(x, w, n, k));
+        let out = product(x, w, n, k);
         let mut dims = x_dims.to_vec();
         if let Some(last) = dims.last_mut() {
             *last = n;
         }
         Ok((CpuStorage::F32(out), Shape::from(dims)))
     }
+}
+
+/// Row-major `out[r·n + j] = Σ_i x[r·k + i] · w[j·k + i]`: up to [`GEMM_MAX_ROWS`] rows on
+/// `model::gemm` (batch-invariant dot products, the weights unpacked), more on
+/// `model::packed_gemm` (a prefill: packing pays there, benches/RESULTS.md), the GEMV without
+/// AVX-512.
+fn product(x: &[f32], w: &[f32], n: usize, k: usize) -> Vec<f32> {
+    let rows = x.len() / k.max(1);
+    let packed = if rows > GEMM_MAX_ROWS {
+        packed_gemm::matmul_t(x, w, n, k)
+    } else {
+        None
+    };
+    packed
+        .or_else(|| gemm::matmul_t(x, w, n, k))
+        .unwrap_or_else(|| gemv(x, w, n, k))
 }
 
 /// Row-major `out[r·n + j] = Σ_i x[r·k + i] · w[j·k + i]`.

@@ -8,6 +8,8 @@ pub mod fast_softmax;
 pub mod gemm;
 pub mod kv_cache;
 pub mod linear;
+pub mod packed_gemm;
+pub mod prompt_attention;
 pub mod q4k;
 pub mod q8;
 pub mod quant;

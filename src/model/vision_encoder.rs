@@ -7,9 +7,10 @@
 //! image cost a handful of kernel calls rather than one each.
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Linear, RmsNorm, VarBuilder};
+use candle_nn::{RmsNorm, VarBuilder};
 
 use super::fast_softmax;
+use super::linear::{linear, Linear};
 use super::vision_windows::{frame_segments, rotary_positions, window_layout, Segment};
 use crate::config::VisionConfig;
 
@@ -46,10 +47,10 @@ impl Attention {
             weights.push(vb.pp(name).get((h, h), "weight")?);
             biases.push(vb.pp(name).get(h, "bias")?);
         }
-        let qkv = Linear::new(Tensor::cat(&weights, 0)?, Some(Tensor::cat(&biases, 0)?));
+        let qkv = Linear::from_weight(Tensor::cat(&weights, 0)?, Some(Tensor::cat(&biases, 0)?));
         Ok(Self {
             qkv,
-            proj: candle_nn::linear(h, h, vb.pp("proj"))?,
+            proj: linear(h, h, vb.pp("proj"))?,
             num_heads: cfg.num_heads,
             head_dim: cfg.head_dim(),
         })
@@ -231,8 +232,8 @@ impl Mlp {
         let weight = Tensor::cat(&[gate.get((i, h), "weight")?, up.get((i, h), "weight")?], 0)?;
         let bias = Tensor::cat(&[gate.get(i, "bias")?, up.get(i, "bias")?], 0)?;
         Ok(Self {
-            gate_up: Linear::new(weight, Some(bias)),
-            down: candle_nn::linear(i, h, vb.pp("down_proj"))?,
+            gate_up: Linear::from_weight(weight, Some(bias)),
+            down: linear(i, h, vb.pp("down_proj"))?,
             intermediate: i,
             act: crate::config::parse_activation(&cfg.hidden_act)
                 .map_err(|e| candle_core::Error::Msg(format!("vision_config.hidden_act: {e}")))?,
@@ -293,7 +294,7 @@ impl Merger {
 
 /// The vision encoder; `forward` turns processor patches into merged tokens at the text width.
 pub struct VisionEncoder {
-    patch_embed: Tensor,
+    patch_embed: Linear,
     blocks: Vec<Block>,
     merger: Merger,
     cfg: VisionConfig,
@@ -320,6 +321,7 @@ impl VisionEncoder {
             .pp("proj")
             .get((h, c, t, p, p), "weight")?
             .reshape((h, c * t * p * p))?;
+        let patch_embed = Linear::from_weight(patch_embed, None);
         let rms = |vb: VarBuilder| candle_nn::rms_norm(h, RMS_EPS, vb);
         let blocks = (0..cfg.depth)
             .map(|i| {
@@ -337,8 +339,8 @@ impl VisionEncoder {
         let vm = vb.pp("merger");
         let merger = Merger {
             ln_q: rms(vm.pp("ln_q"))?,
-            fc1: candle_nn::linear(merged, merged, vm.pp("mlp").pp(0))?,
-            fc2: candle_nn::linear(merged, cfg.out_hidden_size, vm.pp("mlp").pp(2))?,
+            fc1: linear(merged, merged, vm.pp("mlp").pp(0))?,
+            fc2: linear(merged, cfg.out_hidden_size, vm.pp("mlp").pp(2))?,
             merged,
         };
         Ok(Self {
@@ -378,7 +380,7 @@ impl VisionEncoder {
         let x = pixel_values
             .to_device(&self.device)?
             .to_dtype(self.dtype)?
-            .matmul(&self.patch_embed.t()?)?;
+            .apply(&self.patch_embed)?;
         let mut x = x.index_select(&Tensor::new(permutation.as_slice(), &self.device)?, 0)?;
         for block in &self.blocks {
             x = block.forward(&x, &rope, &full, &windows)?;
