@@ -98,6 +98,7 @@ fn quant_rows(c: &mut Criterion) {
 fn decode_step(c: &mut Criterion) {
     // As `echovla`'s main does (before the first parallel loop starts rayon's threads).
     echovla::threads::init();
+    echovla::malloc::init();
     let dev = Device::Cpu;
     let config = ModelConfig::from_json_str(
         r#"{"model_type": "qwen2_5_omni_thinker", "text_config": {

@@ -15,6 +15,7 @@ use mid::median;
 
 fn main() {
     echovla::threads::init();
+    echovla::malloc::init();
     let reps: usize = std::env::args()
         .skip(1)
         .find_map(|a| a.parse().ok())

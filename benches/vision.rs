@@ -106,6 +106,8 @@ fn random_weights(cfg: &VisionConfig) -> HashMap<String, Tensor> {
 }
 
 fn encoder(c: &mut Criterion) {
+    // As `echovla serve` (src/malloc.rs); `GLIBC_TUNABLES=` (any value) keeps glibc's defaults.
+    echovla::malloc::init();
     let cfg = mid_config();
     let vb = VarBuilder::from_tensors(random_weights(&cfg), DType::F32, &Device::Cpu);
     let enc = VisionEncoder::new(&cfg, vb).expect("encoder");

@@ -11,6 +11,7 @@ pub mod device;
 pub mod dump;
 pub mod engine;
 pub mod generate;
+pub mod malloc;
 pub mod model;
 pub mod pipeline;
 pub mod plan;
