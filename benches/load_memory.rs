@@ -63,6 +63,8 @@ fn child(loader: &str, dir: &Path) {
     let report = || println!("{} {} {}", before, status("VmHWM:"), status("VmRSS:"));
     match loader {
         "echovla" => {
+            // As `echovla serve` sets it up (src/malloc.rs).
+            echovla::malloc::init();
             let p = Pipeline::load(
                 &dir.to_string_lossy(),
                 &Device::Cpu,
