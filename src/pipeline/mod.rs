@@ -129,6 +129,11 @@ impl Pipeline {
     /// Loads a checkpoint directory (or a cached HF repo id).
     pub fn load(model: &str, device: &Device, opts: &LoadOptions) -> Result<Self, PipelineError> {
         let ckpt = Checkpoint::open(model, device, opts)?;
+        // The tokenizer and processors first: a broken one fails before gigabytes are read, and the
+        // memory its parsing frees is reused by the weights (loaded after it, the peak held both).
+        let tokenizer = Tokenizer::from_model_dir(&ckpt.dir, Some(&ckpt.config.thinker))?;
+        let eos_token_ids = eos_ids(&ckpt.dir, &ckpt.config.thinker, &tokenizer)?;
+        let processors = Processors::from_model_dir(&ckpt.dir)?;
         // The source (tensor name, shape) stays attached to the error.
         let thinker = Thinker::with_quant(&ckpt.config.thinker, ckpt.var_builder(), opts.quant)?;
         ckpt.finish_loading()?;
@@ -142,9 +147,6 @@ impl Pipeline {
                 quant.block_size()
             );
         }
-        let tokenizer = Tokenizer::from_model_dir(&ckpt.dir, Some(&ckpt.config.thinker))?;
-        let eos_token_ids = eos_ids(&ckpt.dir, &ckpt.config.thinker, &tokenizer)?;
-        let processors = Processors::from_model_dir(&ckpt.dir)?;
         let preprocessor = Preprocessor::new(tokenizer, processors, &ckpt.config.thinker);
         Ok(Self {
             name: model_name(model),
