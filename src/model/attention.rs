@@ -9,10 +9,10 @@
 //! the query heads of a kv group rather than copied per head. Masked keys contribute exact zeros, so a
 //! chunk's rows equal the unchunked ones up to the summation order of the products.
 //!
-//! On the CPU without AVX-512 the scores are scaled and normalised by the causal in-place softmax of `fast_softmax`,
-//! which skips the masked keys instead of adding −∞ to them (Cephes `expf`, ≈1 ulp from libm's):
-//! no mask is built and the score tensor is not copied. Other devices take the eager op order
-//! (scale, additive mask, candle's softmax).
+//! On a CPU without AVX-512 the scores are scaled and normalised by the causal in-place softmax of
+//! `fast_softmax`, which skips the masked keys instead of adding −∞ to them (Cephes `expf`, ≈1 ulp
+//! from libm's): no mask is built and the score tensor is not copied. Other devices take the eager
+//! op order (scale, additive mask, candle's softmax).
 
 use candle_core::{Device, Result, Tensor};
 

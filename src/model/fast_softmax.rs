@@ -23,10 +23,10 @@ pub fn supports_in_place(x: &Tensor) -> bool {
 }
 
 /// Causal softmax(x · scale) along the last dimension of attention scores, in place (see
-/// [`supports_in_place`]; the scale is the product candle's `affine` would apply first): row r (counted over all leading dimensions) is query `r % rows_per_group`
-/// of a chunk whose first query sees `first_visible` keys; each query sees one more key than the one
-/// before. The visible keys get the softmax, the rest exact zeros, as an additive −∞ mask would
-/// give, without building the mask.
+/// [`supports_in_place`]; the scale is the product candle's `affine` would apply first): row r
+/// (counted over all leading dimensions) is query `r % rows_per_group` of a chunk whose first query
+/// sees `first_visible` keys; each query sees one more key than the one before. The visible keys get
+/// the softmax, the rest exact zeros, as an additive −∞ mask would give, without building the mask.
 pub fn causal_softmax_last_dim(
     x: Tensor,
     scale: f32,

@@ -2,10 +2,11 @@
 //!
 //! Decoding multiplies one hidden row by every weight matrix of the decoder and by the LM head;
 //! candle's CPU matmul reaches about 9.5 GB/s of weights for that shape where torch reaches ~25 GB/s
-//! (SPEC §15), and its GEMM ~55 GFLOP/s for a prefill. On AVX-512 every row count goes through
-//! `model::gemm` (register-tiled dot products, the weights streamed once, batch-invariant); on other
-//! x86 CPUs up to [`GEMV_MAX_ROWS`] rows take a GEMV of per-row dot products and more keep candle's
-//! matmul, as does every other device. With `--quant` the decoder's layers hold GGML blocks instead
+//! (SPEC §15). On AVX-512 up to [`GEMM_MAX_ROWS`] rows go through `model::gemm` (register-tiled
+//! dot products, the weights streamed once, batch-invariant) and more through `model::packed_gemm`
+//! (both operands packed, for a prefill and the towers); on other x86 CPUs up to [`GEMV_MAX_ROWS`]
+//! rows take a GEMV of per-row dot products and more keep candle's matmul, as does every other
+//! device. With `--quant` the decoder's layers hold GGML blocks instead
 //! (`model::quant`).
 
 use std::sync::Arc;
