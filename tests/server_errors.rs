@@ -464,6 +464,20 @@ async fn a_full_queue_answers_429_with_retry_after() {
         (status, err["error"]["code"].as_str()),
         (429, Some("queue_full"))
     );
+    // Refused before validation and preprocessing: a prompt over the text limit (413 with room in
+    // the queue) gets the 429, no work done for it.
+    let long = json!({"messages": [{"role": "user", "content": "go ".repeat(40_000)}]});
+    let refused = client
+        .post(server.url("/v1/chat/completions"))
+        .json(&long)
+        .send()
+        .await
+        .expect("POST");
+    let (status, err) = checked_json(&spec, "/v1/chat/completions", "post", refused).await;
+    assert_eq!(
+        (status, err["error"]["code"].as_str()),
+        (429, Some("queue_full"))
+    );
     drop((running, waiting));
     server.stop().await;
 }

@@ -219,6 +219,26 @@ impl Engine {
             .clone())
     }
 
+    /// Refuses as [`Engine::submit`] would if a task came now (loading, draining, a full queue). The
+    /// server asks before it validates and preprocesses a request (media decoding, log-mel,
+    /// templating), so that an overloaded server does not do that work only to answer 429;
+    /// `submit` still decides, as the queue may fill in between.
+    pub fn check_admission(&self) -> Result<(), EngineError> {
+        self.admitting()?;
+        let queue = &self.shared.queue;
+        if queue.len() >= queue.capacity() {
+            return Err(self.queue_full());
+        }
+        Ok(())
+    }
+
+    fn queue_full(&self) -> EngineError {
+        EngineError::QueueFull {
+            capacity: self.shared.queue.capacity(),
+            retry_after_s: self.retry_after_s(),
+        }
+    }
+
     /// Admits a task or refuses it at once (loading, draining, queue full).
     pub fn submit(&self, submission: Submission) -> Result<JobHandle, EngineError> {
         self.admitting()?;
@@ -235,10 +255,7 @@ impl Engine {
         };
         match self.shared.queue.try_push(job) {
             Ok(_) => Ok(JobHandle::new(submission.id, rx, cancel, deadline)),
-            Err(PushError::Full(_)) => Err(EngineError::QueueFull {
-                capacity: self.shared.queue.capacity(),
-                retry_after_s: self.retry_after_s(),
-            }),
+            Err(PushError::Full(_)) => Err(self.queue_full()),
             Err(PushError::Closed(_)) => Err(EngineError::ShuttingDown),
         }
     }

@@ -162,7 +162,15 @@ async fn a_full_queue_refuses_with_a_retry_hint() {
     let s = setup(1, 50, 10);
     let mut running = s.engine.submit(chat("a")).expect("admitted");
     assert!(matches!(running.next().await, Some(Event::Started)));
+    s.engine.check_admission().expect("room for one");
     let _queued = s.engine.submit(chat("b")).expect("one slot in the queue");
+    assert!(
+        matches!(
+            s.engine.check_admission(),
+            Err(EngineError::QueueFull { capacity: 1, .. })
+        ),
+        "the check refuses as submit does"
+    );
     match s.engine.submit(chat("c")) {
         Err(EngineError::QueueFull {
             capacity,

@@ -61,6 +61,8 @@ pub async fn handle(
     let limits = app.limits.clone();
     let messages = req.messages;
     let ego = check_ego(req.ego)?;
+    // A full queue refuses before the work below.
+    app.engine.check_admission()?;
     let engine = app.engine.clone();
     // Validation and preprocessing (media, template, token counting) on the blocking pool: the
     // model's thread only runs the model.

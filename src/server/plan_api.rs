@@ -91,6 +91,8 @@ pub async fn handle(
         )))
         }
     };
+    // A full queue refuses before the work below.
+    app.engine.check_admission()?;
     let limits = app.limits.clone();
     let engine = app.engine.clone();
     // Validation and preprocessing (media decoding, resizing, log-mel, templating, token counting)
