@@ -345,13 +345,31 @@ mod avx512 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn values(len: usize, seed: usize) -> Vec<f32> {
+    /// Deterministic values in [-1.22, 1.22], shared with `model::packed_gemm`'s tests.
+    pub(crate) fn values(len: usize, seed: usize) -> Vec<f32> {
         (0..len)
             .map(|i| (((i * 37 + seed * 11) % 101) as f32 - 50.0) / 41.0)
             .collect()
+    }
+
+    /// `got [rows, n]` equals `x [rows, k] · w [n, k]ᵀ` summed in f64, within 1e-4 relative.
+    pub(crate) fn assert_plain_product(got: &[f32], x: &[f32], w: &[f32], n: usize, k: usize) {
+        let rows = x.len() / k;
+        for r in 0..rows {
+            for j in 0..n {
+                let want: f64 = (0..k)
+                    .map(|i| x[r * k + i] as f64 * w[j * k + i] as f64)
+                    .sum();
+                let g = got[r * n + j] as f64;
+                assert!(
+                    (g - want).abs() < 1e-4 * want.abs().max(1.0),
+                    "rows {rows} k {k} n {n} at ({r}, {j}): {g} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]
@@ -369,18 +387,7 @@ mod tests {
         ] {
             let (x, w) = (values(rows * k, 1), values(n * k, 2));
             let got = matmul_t(&x, &w, n, k).expect("avx512");
-            for r in 0..rows {
-                for j in 0..n {
-                    let want: f64 = (0..k)
-                        .map(|i| x[r * k + i] as f64 * w[j * k + i] as f64)
-                        .sum();
-                    let g = got[r * n + j] as f64;
-                    assert!(
-                        (g - want).abs() < 1e-4 * want.abs().max(1.0),
-                        "rows {rows} k {k} n {n} at ({r}, {j}): {g} vs {want}"
-                    );
-                }
-            }
+            assert_plain_product(&got, &x, &w, n, k);
         }
     }
 

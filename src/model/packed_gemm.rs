@@ -263,16 +263,10 @@ mod avx512 {
                         };
                         // SAFETY: `available()` checked AVX-512F.
                         unsafe { pack_avx512(&block, b) };
-                        // (`b [k, n]` is attention's values: small, in cache.)
-                        let next = (order == Order::Rows && pc + kc < k)
-                            .then(|| NextBlock::new(&block, p1 - p0));
                         for q in 0..(c1 - c0).div_ceil(NR) {
                             let col = c0 + q * NR;
                             let cols = NR.min(c1 - col);
                             for p in p0..p1 {
-                                if let Some(next) = &next {
-                                    next.prefetch(q * (p1 - p0) + p - p0);
-                                }
                                 let r0 = p * MR;
                                 // SAFETY: `available()` checked AVX-512F and VL; the panels hold
                                 // `kc` steps from these offsets (`a`: panel p of `k·MR`, `b`: panel
@@ -299,44 +293,6 @@ mod avx512 {
         // SAFETY: the tasks stored all `rows × n` outputs (their blocks tile them, `k` ≥ 1).
         unsafe { out.set_len(len) };
         out
-    }
-
-    /// The weights of a task's next block of `k`, fetched into L2 a few lines per micro-tile while
-    /// the current block is multiplied: packing then reads them from L2, not memory (packing was a
-    /// memory-bound pause between blocks, ~5 % of a prefill: the weights are read from memory once
-    /// per prompt, ~12 GB/s).
-    struct NextBlock<'a> {
-        block: WeightBlock<'a>,
-        /// Weight rows to fetch per micro-tile (rounded up), over the current block's tiles.
-        rows_per_tile: usize,
-    }
-
-    impl<'a> NextBlock<'a> {
-        fn new(current: &WeightBlock<'a>, panels: usize) -> Self {
-            let block = WeightBlock {
-                pc: current.pc + current.kc,
-                kc: KC.min(current.k - current.pc - current.kc),
-                ..*current
-            };
-            let tiles = (current.c1 - current.c0).div_ceil(NR) * panels.max(1);
-            Self {
-                rows_per_tile: (current.c1 - current.c0).div_ceil(tiles),
-                block,
-            }
-        }
-
-        /// Before micro-tile `t`: the next block's part of weight rows `t·rows_per_tile..`.
-        fn prefetch(&self, t: usize) {
-            let b = &self.block;
-            let first = b.c0 + t * self.rows_per_tile;
-            for row in first..(first + self.rows_per_tile).min(b.c1) {
-                let start = row * b.k + b.pc;
-                for line in (0..b.kc).step_by(16) {
-                    // SAFETY: a prefetch hint only; `start + line` < `w.len()`.
-                    unsafe { _mm_prefetch::<_MM_HINT_T1>(b.w.as_ptr().add(start + line).cast()) };
-                }
-            }
-        }
     }
 
     /// The inputs' panels (as `pack_inputs`): 16 steps of `k` at a time by a transpose in
@@ -519,12 +475,7 @@ mod avx512 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn values(len: usize, seed: usize) -> Vec<f32> {
-        (0..len)
-            .map(|i| (((i * 37 + seed * 11) % 101) as f32 - 50.0) / 41.0)
-            .collect()
-    }
+    use crate::model::gemm::tests::{assert_plain_product, values};
 
     #[test]
     fn matches_a_plain_sum_for_every_remainder() {
@@ -543,18 +494,7 @@ mod tests {
         ] {
             let (x, w) = (values(rows * k, 1), values(n * k, 2));
             let got = matmul_t(&x, &w, n, k).expect("avx512");
-            for r in 0..rows {
-                for j in 0..n {
-                    let want: f64 = (0..k)
-                        .map(|i| x[r * k + i] as f64 * w[j * k + i] as f64)
-                        .sum();
-                    let g = got[r * n + j] as f64;
-                    assert!(
-                        (g - want).abs() < 1e-4 * want.abs().max(1.0),
-                        "rows {rows} k {k} n {n} at ({r}, {j}): {g} vs {want}"
-                    );
-                }
-            }
+            assert_plain_product(&got, &x, &w, n, k);
         }
     }
 
