@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# After train.py: the prompt check, the test split through the server, the fixtures and examples.
-#   bash training/after_train.sh [RUN_DIR]   (default training/runs/main; the data in $DATA, default /work/mini-data3;
+# After train.py: the prompt check, the test split through the server (and where it goes wrong), the fixtures
+# and examples.
+#   bash training/after_train.sh [RUN_DIR]   (default training/runs/main; the data in $DATA, default /work/mini-data4;
 #   the model in $MODEL, default models/echovla-mini; FIXTURES=0 skips step 5, the fixtures and examples)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${1:-training/runs/main}
-DATA=${DATA:-/work/mini-data3}
+DATA=${DATA:-/work/mini-data4}
 MODEL=${MODEL:-models/echovla-mini}
 PY=${PY:-/work/pyenv/bin/python}
 PORT=${PORT:-8093}
@@ -18,6 +19,8 @@ t0=$(date +%s)
 $PY training/eval_server.py --server "http://127.0.0.1:$PORT" --dataset "$DATA/test.jsonl" \
     --out "$RUN/test_server.json" --concurrency 2 > "$RUN/test_server_summary.json"
 t1=$(date +%s)
+$PY training/error_report.py --dataset "$DATA/test.jsonl" --answers "$RUN/test_server.json" \
+    --json "$RUN/error_report.json" > "$RUN/error_report.txt"
 target/release/echovla eval --server "http://127.0.0.1:$PORT" --dataset "$DATA/test.jsonl" --concurrency 2 \
     --results "$RUN/test_eval_results.jsonl" > "$RUN/test_eval.md"
 t2=$(date +%s)

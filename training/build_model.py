@@ -61,10 +61,14 @@ def corpus():
     metas = [f"{lat}, {lon}" for lat in ["go straight", "turn left", "turn right", "change lanes to the left",
                                           "change lanes to the right", "pull over"]
              for lon in ["keep speed", "accelerate", "decelerate", "stop"]]
-    for canonical in world.CANONICAL.values():
-        for emo, delivery in world.DELIVERY.items():
-            for meta in metas[:: max(1, len(metas) // 6)]:
-                lines.append(world.cot_text(canonical, emo, 0.37, meta, [(12.34, -0.56)] * 6))
+    scenes = [{"intersection_m": d, "light": light, "lead_m": None} for d in world.INTERSECTION_DISTANCES
+              for light in world.LIGHT_TEXT] + [{"intersection_m": None, "light": "none", "lead_m": d}
+                                               for d in world.LEAD_DISTANCES + [None]]
+    for k, canonical in enumerate(world.CANONICAL.values()):
+        for j, (emo, delivery) in enumerate(world.DELIVERY.items()):
+            for i, meta in enumerate(metas[:: max(1, len(metas) // 6)]):
+                scene = world.scene_text(scenes[(k + j + i) % len(scenes)], world.EGO_SPEEDS[i % 5], i % 4 == 0)
+                lines.append(world.cot_text(scene, canonical, emo, 0.37, meta, [(12.34, -0.56)] * 6))
     for meta in metas:
         lines.append(f"Meta action: {meta}\n")
     lines += [f"Trajectory: [(+{i}.{i}0, -0.{i}5), (-{i}.00, +{i}.{i}{i})]" for i in range(10)] * 5

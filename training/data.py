@@ -7,6 +7,7 @@ zero samples, cut to ceil(len/160) frames — bit-identical to the processor's p
 frames) on the valid frames, at 1/400 of its cost.
 """
 
+import io
 import math
 
 import numpy as np
@@ -44,6 +45,16 @@ def image_inputs(processor, path):
     img = Image.open(path).convert("RGB")
     out = processor.image_processor(images=[img], return_tensors="pt")
     return out["pixel_values"], out["image_grid_thw"]
+
+
+def rendered_image_inputs(processor, scene, seed):
+    """A fresh picture of `scene` (render.py, seeded: other horizon, colours, car paint and noise) through
+    the same JPEG round trip as synth.py's files, then the processor: the training images' augmentation."""
+    import render
+    buf = io.BytesIO()
+    render.save_jpeg(buf, render.render(scene, np.random.default_rng(seed)))
+    buf.seek(0)
+    return image_inputs(processor, buf)[0]
 
 
 def prompt_ids(processor, ego, grid_thw, n_frames):

@@ -1,7 +1,7 @@
 """Parse the canonical CoT (shared/COT_FORMAT.md) and score plans against a manifest's ground truth.
 
 L2 in the uniad convention (EVAL.md): the error at 1 s / 2 s / 3 s is that of waypoint 2 / 4 / 6; avg is
-their mean. Accuracy of meta action and emotion: exact string match (after lower-casing and trimming).
+their mean. Accuracy of meta action, emotion and scene line: exact string match (after lower-casing and trimming).
 """
 
 import math
@@ -11,7 +11,9 @@ NUM = r"([+-]?\d+(?:\.\d+)?)"
 
 
 def parse(text):
-    out = {"emotion": None, "arousal": None, "meta_action": None, "trajectory": None}
+    out = {"scene": None, "emotion": None, "arousal": None, "meta_action": None, "trajectory": None}
+    m = re.search(r"^Scene:\s*(.+)$", text, re.M | re.I)
+    out["scene"] = m.group(1).strip().lower() if m else None
     m = re.search(r"^Emotion:\s*(.+)$", text, re.M | re.I)
     out["emotion"] = m.group(1).strip().lower() if m else None
     m = re.search(r"^Arousal:\s*" + NUM, text, re.M | re.I)
@@ -43,6 +45,7 @@ def score(rows, texts):
     for emo in ("normal", "urgent", "hesitant"):
         groups[emo] = [i for i, r in enumerate(rows) if r["emotion"] == emo]
     parsed = [parse(t) for t in texts]
+    truth = [parse(r.get("target", "")) for r in rows]
     report = {}
     for name, idx in groups.items():
         if not idx:
@@ -59,6 +62,9 @@ def score(rows, texts):
             "parseable": round(len(ok) / len(idx), 4),
             "meta_action_accuracy": round(sum(parsed[i]["meta_action"] == rows[i]["meta_action"] for i in idx) / len(idx), 4),
             "emotion_accuracy": round(sum(parsed[i]["emotion"] == rows[i]["emotion"] for i in idx) / len(idx), 4),
+            # the scene line (targets made since run mini17 have one): what the model saw and assumed
+            **({"scene_accuracy": round(sum(parsed[i]["scene"] == truth[i]["scene"] for i in idx) / len(idx), 4)}
+               if all(truth[i]["scene"] for i in idx) else {}),
             "l2_uniad_m": l2,
             "arousal_mae": round(sum(abs(a - b) for a, b in ar) / len(ar), 4) if ar else None,
             "arousal_pearson": (round(p, 4) if (p := _pearson([a for a, _ in ar], [b for _, b in ar])) is not None else None),

@@ -115,7 +115,7 @@ def make_triple(args):
             f = min(f, 1.0)  # a red light, a close lead vehicle or a stop: an urgent voice does not go farther
         traj = [(round(x, 2), round(y, 2)) for x, y in modulate(points(f), emo)[1:]]
         canonical = world.CANONICAL[d["maneuver"]]
-        target = world.cot_text(canonical, emo, a, meta, traj)
+        target = world.cot_text(world.scene_text(d["scene"], speed, ego is None), canonical, emo, a, meta, traj)
         token = f"{base}-{emo}"
         conv_rel = f"{split}/conversations/{token}.json"
         rows.append({
@@ -164,16 +164,42 @@ def write_split(out, split, n_triples, seed, jobs):
     return sum(len(r) for r in results)
 
 
+def retarget(manifest):
+    """Prepends `world.scene_text` to each row's target unless it has one (rows keep every other field)."""
+    with open(manifest) as fh:
+        rows = [json.loads(line) for line in fh if line.strip()]
+    changed = 0
+    for r in rows:
+        if not r["target"].startswith("Scene:"):
+            line = world.scene_text(r["scene"], r["planned_speed_mps"], "ego" not in r)
+            r["target"] = f"{line}\n{r['target']}"
+            changed += 1
+    with open(manifest + ".tmp", "w") as fh:
+        for r in rows:
+            fh.write(json.dumps(r) + "\n")
+    os.replace(manifest + ".tmp", manifest)
+    return changed
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--n", type=int, required=True, help="training samples (a multiple of 3: triples)")
+    ap.add_argument("--n", type=int, help="training samples (a multiple of 3: triples)")
     ap.add_argument("--n-val", type=int)
     ap.add_argument("--n-test", type=int)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--splits", default="train,val,test")
+    ap.add_argument("--retarget", action="store_true",
+                    help="only prepend the scene line to the targets of an existing --out (data made before the "
+                         "CoT had one); the result equals a fresh run's")
     args = ap.parse_args()
+    if args.retarget:
+        for split in args.splits.split(","):
+            print(f"{split}: {retarget(os.path.join(args.out, f'{split}.jsonl'))} targets rewritten", flush=True)
+        return
+    if args.n is None:
+        ap.error("--n is required (except with --retarget)")
     sizes = {"train": args.n, "val": args.n_val or max(3, args.n // 25), "test": args.n_test or max(3, args.n // 15)}
     os.makedirs(args.out, exist_ok=True)
     for split in args.splits.split(","):

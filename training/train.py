@@ -13,6 +13,7 @@ samples with transformers' generate, write RUN/metrics.json, RUN/loss.png, RUN/l
 """
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -145,6 +146,8 @@ def main():
     ap.add_argument("--pretrain-lr", type=float, default=2e-3)
     ap.add_argument("--warp", action="store_true", help="mel-axis warping of the pretraining clips (pretrain_audio.freq_warp)")
     ap.add_argument("--ctc", type=float, default=0.0, help="weight of the CTC loss during the fine-tune (0: off)")
+    ap.add_argument("--rerender", type=float, default=0.0,
+                    help="probability that a training sample's picture is a fresh rendering of its scene")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -162,7 +165,10 @@ def main():
         train_rows = train_rows[: args.train_n]
     val_rows = read_jsonl(os.path.join(args.data, "val.jsonl"))
     # validation: whole triples first, so the per-emotion figures share scenes
-    cache = os.path.join(args.data, f"cache-{build_model.MAX_PIXELS}-{len(train_rows)}.pt")
+    # keyed by what the cached token ids depend on: the targets and the tokenizer (both change with the CoT)
+    key = hashlib.sha1("\n".join(r["target"] for r in train_rows + val_rows).encode())
+    key.update(processor.tokenizer.backend_tokenizer.to_str().encode())
+    cache = os.path.join(args.data, f"cache-{build_model.MAX_PIXELS}-{len(train_rows)}-{key.hexdigest()[:10]}.pt")
     if os.path.exists(cache):
         train, val = torch.load(cache)
     else:
@@ -229,7 +235,14 @@ def main():
             rng.shuffle(perm)
             order += perm
         batch_idx, order = order[: args.batch], order[args.batch:]
-        b = data.collate([train[i] for i in batch_idx], pad)
+        items = [train[i] for i in batch_idx]
+        if args.rerender > 0:
+            # the vision tower saw each of the 4000 training pictures six times and learned them, not the
+            # lead car (test scene line: a car seen on 34 of 60 clear roads); a new picture each time
+            items = [dict(it, pixel_values=data.rendered_image_inputs(processor, train_rows[i]["scene"],
+                                                                      rng.randrange(2 ** 32)))
+                     if rng.random() < args.rerender else it for i, it in zip(batch_idx, items)]
+        b = data.collate(items, pad)
         labels = b.pop("labels")
         for g in opt.param_groups:
             g["lr"] = lr_at(step, args.steps, args.warmup, args.lr, (time.time() - t_train) / budget_train_s)

@@ -339,9 +339,27 @@ def fmt_signed(v):
     return "+0.00" if s == "-0.00" else s
 
 
-def cot_text(canonical, emotion, arousal, meta, traj):
+LIGHT_TEXT = {"none": "no traffic light", "green": "green light", "red": "red light"}
+
+
+def scene_text(scene, speed, assumed):
+    """The CoT's first line: what the camera shows and the speed the plan starts from (`assumed` when the
+    request has no ego state). The planner's decisions are functions of these facts, so the model states
+    them before it decides (perception first, as driving VLAs' CoTs do); the parser keeps the line as
+    reasoning."""
+    if scene["intersection_m"] is not None:
+        view = f"intersection {scene['intersection_m']:.0f} m ahead, {LIGHT_TEXT[scene['light']]}"
+    elif scene["lead_m"] is not None:
+        view = f"open road, vehicle {scene['lead_m']:.0f} m ahead"
+    else:
+        view = "open road, clear"
+    return f"Scene: {view}; speed {speed:.0f} m/s{' (assumed)' if assumed else ''}."
+
+
+def cot_text(scene_line, canonical, emotion, arousal, meta, traj):
     pts = ", ".join(f"({fmt_signed(x)}, {fmt_signed(y)})" for x, y in traj)
-    return (f"Audio analysis: The user asks to {canonical}, {DELIVERY[emotion]}.\n"
+    return (f"{scene_line}\n"
+            f"Audio analysis: The user asks to {canonical}, {DELIVERY[emotion]}.\n"
             f"Emotion: {emotion}\n"
             f"Arousal: {arousal:.2f}\n"
             f"Meta action: {meta}\n"
