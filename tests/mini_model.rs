@@ -142,3 +142,23 @@ fn plans_go_the_commanded_way() {
         path_length(&hesitant)
     );
 }
+
+/// The canonical-CoT grammar admits the mini model's own format (its `Scene:` line first): asked for
+/// constrained decoding, it writes exactly what it writes unconstrained.
+#[test]
+fn constrained_decoding_leaves_the_mini_models_plans_alone() {
+    for s in mini_samples().iter().take(2) {
+        let free = plan(s);
+        let mut req = mini_request(s);
+        req.options.constrain_cot = Some(true);
+        let constrained = mini()
+            .plan(&req, |_| ControlFlow::Continue(()))
+            .expect("a constrained plan");
+        assert!(
+            free.generation.text.starts_with("Scene: "),
+            "{}",
+            free.generation.text
+        );
+        assert_eq!(constrained.generation.text, free.generation.text);
+    }
+}

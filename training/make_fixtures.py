@@ -1,7 +1,7 @@
 """Held-out samples for the Rust tests, the README example and the hand-made "unseen" commands.
 
-    python training/make_fixtures.py --model models/echovla-mini --data /work/mini-data3 \
-        --fixtures tests/fixtures/mini --examples models/echovla-mini/examples --unseen-out training/runs/mini16/unseen
+    python training/make_fixtures.py --model models/echovla-mini --data /work/mini-data4 \
+        --fixtures tests/fixtures/mini --examples models/echovla-mini/examples --unseen-out training/runs/mini17/unseen
 
 1. tests/fixtures/mini/: ≤ 12 samples of the *test* split (phrasings and voices never trained on), chosen
    by a fixed rule: for each role (a left turn triple — normal, urgent, hesitant of the same scene and

@@ -14,14 +14,16 @@ use super::TokenConstraint;
 use crate::prompt::byte_level::token_bytes;
 use crate::prompt::tokenizer::Tokenizer;
 
-/// The canonical plan: one field per line, six waypoints with two decimals and explicit signs.
-/// Free-text fields are bounded so that a constrained generation always finishes.
+/// The canonical plan: one field per line, six waypoints with two decimals and explicit signs, after
+/// an optional `Scene:` line (what the camera shows; EchoVLA-mini writes one, the parser keeps it as
+/// reasoning). Free-text fields are bounded so that a constrained generation always finishes.
 pub fn canonical_cot_regex(waypoints: usize) -> String {
     let number = r"[+-](0|[1-9][0-9]?)\.[0-9]{2}";
     let point = format!(r"\({number}, {number}\)");
     let more = waypoints.saturating_sub(1);
     format!(
-        "Audio analysis: [A-Za-z0-9 ,.'\"!?-]{{1,120}}\n\
+        "(Scene: [A-Za-z0-9 ,.;()/-]{{1,100}}\n)?\
+         Audio analysis: [A-Za-z0-9 ,.'\"!?-]{{1,120}}\n\
          Emotion: (normal|urgent|hesitant)\n\
          Arousal: (0\\.[0-9]{{2}}|1\\.00)\n\
          Meta action: [a-z ,]{{1,40}}\n\
