@@ -20,16 +20,10 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import metrics  # noqa: E402
+import world  # noqa: E402
 
-HEARD = re.compile(r"asks to (.*?), (?:at a calm|fast and|slowly)")
-
-
-def scene_kind(scene):
-    if scene["intersection_m"] is not None:
-        return f"intersection {scene['intersection_m']:.0f} m, {scene['light']}"
-    if scene["lead_m"] is not None:
-        return f"lead {scene['lead_m']:.0f} m"
-    return "open road"
+# the command the model names: world.cot_text's "The user asks to <canonical>, <delivery>."
+HEARD = re.compile(r"asks to (.*?), (?:" + "|".join(map(re.escape, world.DELIVERY.values())) + r")\.")
 
 
 def l2_avg(got, want):
@@ -62,11 +56,11 @@ def report(rows, texts):
         if p["trajectory"] is None:
             continue
         e = l2_avg(p["trajectory"], row["trajectory"])
-        for key in ("all", cls, "scene: " + scene_kind(row["scene"]), "command: " + row["maneuver"],
+        for key in ("all", cls, "scene: " + world.scene_view(row["scene"]), "command: " + row["maneuver"],
                     "emotion: " + row["emotion"]):
             l2[key].append(e)
         if not meta_ok:
-            wrong_meta.append({"token": row["token"], "scene": scene_kind(row["scene"]),
+            wrong_meta.append({"token": row["token"], "scene": world.scene_view(row["scene"]),
                                "speed": row["planned_speed_mps"], "command": row["maneuver"],
                                "heard": heard, "want": row["meta_action"], "got": p["meta_action"],
                                "seen": p["scene"], "l2": round(e, 2)})
@@ -97,10 +91,10 @@ def main():
     print("classes:", rep["classes"])
     print("scene line:", rep["scene_line"])
     for k, v in rep["l2_avg_m"].items():
-        print(f"L2 {k:40s} n={v['n']:4d} mean {v['mean']:.2f} median {v['median']:.2f}")
+        print(f"L2 {k:52s} n={v['n']:4d} mean {v['mean']:.2f} median {v['median']:.2f}")
     print(f"wrong meta actions ({len(rep['wrong_meta_actions'])}):")
     for w in rep["wrong_meta_actions"]:
-        print(f"  {w['token']:22s} {w['command']:10s} {w['scene']:28s} {w['speed']:4.0f} m/s "
+        print(f"  {w['token']:22s} {w['command']:10s} {w['scene']:38s} {w['speed']:4.0f} m/s "
               f"heard={w['heard']!s:5s} want {w['want']!r} got {w['got']!r} saw {w['seen']!r}")
 
 

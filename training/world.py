@@ -342,18 +342,22 @@ def fmt_signed(v):
 LIGHT_TEXT = {"none": "no traffic light", "green": "green light", "red": "red light"}
 
 
+def scene_view(scene):
+    """What the camera shows, in words: `intersection 10 m ahead, red light`, `open road, vehicle 20 m
+    ahead` or `open road, clear`."""
+    if scene["intersection_m"] is not None:
+        return f"intersection {scene['intersection_m']:.0f} m ahead, {LIGHT_TEXT[scene['light']]}"
+    if scene["lead_m"] is not None:
+        return f"open road, vehicle {scene['lead_m']:.0f} m ahead"
+    return "open road, clear"
+
+
 def scene_text(scene, speed, assumed):
     """The CoT's first line: what the camera shows and the speed the plan starts from (`assumed` when the
     request has no ego state). The planner's decisions are functions of these facts, so the model states
     them before it decides (perception first, as driving VLAs' CoTs do); the parser keeps the line as
     reasoning."""
-    if scene["intersection_m"] is not None:
-        view = f"intersection {scene['intersection_m']:.0f} m ahead, {LIGHT_TEXT[scene['light']]}"
-    elif scene["lead_m"] is not None:
-        view = f"open road, vehicle {scene['lead_m']:.0f} m ahead"
-    else:
-        view = "open road, clear"
-    return f"Scene: {view}; speed {speed:.0f} m/s{' (assumed)' if assumed else ''}."
+    return f"Scene: {scene_view(scene)}; speed {speed:.0f} m/s{' (assumed)' if assumed else ''}."
 
 
 def cot_text(scene_line, canonical, emotion, arousal, meta, traj):
