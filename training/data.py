@@ -57,6 +57,33 @@ def rendered_image_inputs(processor, scene, seed):
     return image_inputs(processor, buf)[0]
 
 
+def _render_view(job):
+    scene, seed = job
+    return rendered_image_inputs(_VIEW_PROCESSOR, scene, seed).half()
+
+
+_VIEW_PROCESSOR = None
+
+
+def rendered_views(processor, scenes, k, seed, workers=2):
+    """k fresh pictures of each scene (rendered_image_inputs, seeded by (seed, scene index, view)), as half
+    pixel values: rendered once before training so that a run sees several pictures of each scene without
+    paying the rendering at every step. Returns a list (per scene) of k tensors."""
+    global _VIEW_PROCESSOR
+    import multiprocessing as mp
+    jobs = [(sc, int(np.random.SeedSequence([seed, i, j]).generate_state(1)[0]))
+            for i, sc in enumerate(scenes) for j in range(k)]
+    _VIEW_PROCESSOR = processor
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with mp.get_context("fork").Pool(workers) as pool:
+            flat = pool.map(_render_view, jobs, chunksize=64)
+    finally:
+        torch.set_num_threads(torch_threads)
+    return [flat[i * k:(i + 1) * k] for i in range(len(scenes))]
+
+
 def prompt_ids(processor, ego, grid_thw, n_frames):
     text = processor.apply_chat_template(conversation("image", "audio", ego), add_generation_prompt=True,
                                          tokenize=False)

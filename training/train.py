@@ -148,6 +148,9 @@ def main():
     ap.add_argument("--ctc", type=float, default=0.0, help="weight of the CTC loss during the fine-tune (0: off)")
     ap.add_argument("--rerender", type=float, default=0.0,
                     help="probability that a training sample's picture is a fresh rendering of its scene")
+    ap.add_argument("--views", type=int, default=0,
+                    help="extra pictures of each training scene rendered before training; a scene's samples "
+                         "cycle through its original and these (data.rendered_views; cached beside the data)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -176,6 +179,21 @@ def main():
         train = preprocess(processor, args.data, train_rows, images)
         val = preprocess(processor, args.data, val_rows, images)
         torch.save((train, val), cache)
+    views = {}  # training image path -> [original, view 1 .. view K] pixel values, used in turn
+    if args.views > 0:
+        scene_of = {r["image"]: r["scene"] for r in train_rows}
+        paths = sorted(scene_of)
+        vcache = os.path.join(args.data, f"views-{build_model.MAX_PIXELS}-{len(paths)}-{args.views}-{args.seed}.pt")
+        if os.path.exists(vcache):
+            extra = torch.load(vcache)
+        else:
+            extra = data.rendered_views(processor, [scene_of[p] for p in paths], args.views, args.seed)
+            torch.save(extra, vcache)
+        first = {}
+        for it, r in zip(train, train_rows):
+            first.setdefault(r["image"], it["pixel_values"])
+        views = {p: [first[p]] + extra[i] for i, p in enumerate(paths)}
+    view_turn = {}
     val_clips = ([v["features"] for v in val], [r["phrasing"] for r in val_rows])  # the tower's own check
     val = val[: args.val_n]
     t_prep = time.time() - t_start
@@ -242,6 +260,14 @@ def main():
             items = [dict(it, pixel_values=data.rendered_image_inputs(processor, train_rows[i]["scene"],
                                                                       rng.randrange(2 ** 32)))
                      if rng.random() < args.rerender else it for i, it in zip(batch_idx, items)]
+        if views:
+            picked = []
+            for i, it in zip(batch_idx, items):
+                path = train_rows[i]["image"]
+                n = view_turn.get(path, 0)
+                view_turn[path] = n + 1
+                picked.append(dict(it, pixel_values=views[path][n % len(views[path])]))
+            items = picked
         b = data.collate(items, pad)
         labels = b.pop("labels")
         for g in opt.param_groups:
