@@ -5,8 +5,9 @@
         --out training/runs/main/test_server.json
 
 Each sample is sent as JSON (base64 image and audio, the manifest's `ego` when present, greedy,
-max_new_tokens 200); the answer text is scored by metrics.py (meta action, emotion, L2 uniad by
-emotion, arousal vs the acoustic arousal). `echovla eval --server` gives the same L2 plus collisions.
+max_new_tokens 200; --constrain-cot adds options.constrain_cot); the answer text is scored by
+metrics.py (meta action, emotion, L2 uniad by emotion, arousal vs the acoustic arousal).
+`echovla eval --server` gives the same L2 plus collisions.
 """
 
 import argparse
@@ -27,9 +28,9 @@ def b64(path):
         return base64.b64encode(f.read()).decode()
 
 
-def ask(server, root, row):
+def ask(server, root, row, constrain_cot=False):
     body = {"image": b64(os.path.join(root, row["image"])), "audio": b64(os.path.join(root, row["audio"])),
-            "options": {"max_new_tokens": 200, "seed": 0}}
+            "options": {"max_new_tokens": 200, "seed": 0, "constrain_cot": constrain_cot}}
     if "ego" in row:
         body["ego"] = row["ego"]
     req = urllib.request.Request(server.rstrip("/") + "/v1/plan", data=json.dumps(body).encode(),
@@ -45,6 +46,8 @@ def main():
     ap.add_argument("--out", required=True)
     ap.add_argument("--n", type=int, default=0)
     ap.add_argument("--concurrency", type=int, default=2)
+    ap.add_argument("--constrain-cot", action="store_true",
+                    help="options.constrain_cot: decode within the canonical CoT grammar (docs/server.md)")
     a = ap.parse_args()
     root = os.path.dirname(os.path.abspath(a.dataset))
     with open(a.dataset) as f:
@@ -53,11 +56,11 @@ def main():
         rows = rows[: a.n]
     t = time.time()
     with ThreadPoolExecutor(a.concurrency) as ex:
-        answers = list(ex.map(lambda r: ask(a.server, root, r), rows))
+        answers = list(ex.map(lambda r: ask(a.server, root, r, a.constrain_cot), rows))
     texts = [ans["text"] for ans in answers]
     report = metrics.score(rows, texts)
     server_parse_errors = sum(1 for ans in answers if ans["plan"].get("error"))
-    out = {"dataset": a.dataset, "samples": len(rows), "seconds": round(time.time() - t, 1),
+    out = {"dataset": a.dataset, "constrain_cot": a.constrain_cot, "samples": len(rows), "seconds": round(time.time() - t, 1),
            "server_parse_errors": server_parse_errors, "report": report,
            "outputs": [{"token": r["token"], "text": x} for r, x in zip(rows, texts)]}
     with open(a.out, "w") as f:

@@ -7,7 +7,7 @@
    by a fixed rule: for each role (a left turn triple — normal, urgent, hesitant of the same scene and
    command —, a right turn, a stop, a go-straight, a lane change to the left, a pull-over), the first test
    sample (in manifest order) with that ground truth whose greedy plan by the shipped model (transformers)
-   has the right meta action (if none of the first MAX_TRIES has, the first one, flagged
+   has the right meta action and a parseable trajectory (if none of the first MAX_TRIES has, the first one, flagged
    model_meta_action_ok: false). The model's transformers output is stored beside the ground truth, so a Rust
    test can also compare text. samples.jsonl: token, image, audio, ego?, emotion, meta_action, command,
    trajectory (GT), arousal (acoustic), hf_text (the model's greedy answer under transformers), role.
@@ -95,7 +95,10 @@ def fixtures(model, proc, root, out, split="test", roles=None, append=False):
             texts = [plan_text(model, proc, root, r) for r in group]
             first = first or (group, texts)
             tried += 1
-            ok = all(metrics.parse(t)["meta_action"] == r["meta_action"] for t, r in zip(texts, group))
+            # the model's answer names the ground truth's meta action and its trajectory parses (the Rust
+            # tests require both of every fixture)
+            ok = all(metrics.parse(t)["meta_action"] == r["meta_action"] and metrics.parse(t)["trajectory"]
+                     for t, r in zip(texts, group))
             if ok or tried == MAX_TRIES:
                 break
         if first is None:
