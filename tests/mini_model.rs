@@ -54,6 +54,8 @@ fn path_length(out: &PlanOutput) -> f64 {
 fn no_model_flag_means_the_bundled_mini_model() {
     assert_eq!(mini().name, "echovla-mini");
     assert!(!mini().is_demo());
+    // It was trained on the canonical CoT: a request that does not say decodes within that grammar.
+    assert!(mini().constrain_cot_by_default);
 }
 
 /// The meta action and emotion of a CoT text (transformers' answer, stored with the fixture).
@@ -143,17 +145,20 @@ fn plans_go_the_commanded_way() {
     );
 }
 
-/// The canonical-CoT grammar admits the mini model's own format (its `Scene:` line first): asked for
-/// constrained decoding, it writes exactly what it writes unconstrained.
+/// The canonical-CoT grammar admits the mini model's own format (its `Scene:` line first): where
+/// its free answer parses, constrained decoding (its default) writes exactly the same.
 #[test]
 fn constrained_decoding_leaves_the_mini_models_plans_alone() {
-    for s in mini_samples().iter().take(2) {
-        let free = plan(s);
+    let with = |s: &Value, constrain: bool| {
         let mut req = mini_request(s);
-        req.options.constrain_cot = Some(true);
-        let constrained = mini()
+        req.options.constrain_cot = Some(constrain);
+        mini()
             .plan(&req, |_| ControlFlow::Continue(()))
-            .expect("a constrained plan");
+            .expect("a plan")
+    };
+    for s in mini_samples().iter().take(2) {
+        let free = with(s, false);
+        let constrained = with(s, true);
         assert!(
             free.generation.text.starts_with("Scene: "),
             "{}",

@@ -5,8 +5,9 @@
         --out training/runs/main/test_server.json
 
 Each sample is sent as JSON (base64 image and audio, the manifest's `ego` when present, greedy,
-max_new_tokens 200; --constrain-cot adds options.constrain_cot); the answer text is scored by
-metrics.py (meta action, emotion, L2 uniad by emotion, arousal vs the acoustic arousal).
+max_new_tokens 200; --constrain-cot / --no-constrain-cot set options.constrain_cot, else the server's
+default for the model holds); the answer text is scored by metrics.py (meta action, emotion, L2 uniad
+by emotion, arousal vs the acoustic arousal).
 `echovla eval --server` gives the same L2 plus collisions.
 """
 
@@ -28,9 +29,11 @@ def b64(path):
         return base64.b64encode(f.read()).decode()
 
 
-def ask(server, root, row, constrain_cot=False):
+def ask(server, root, row, constrain_cot=None):
     body = {"image": b64(os.path.join(root, row["image"])), "audio": b64(os.path.join(root, row["audio"])),
-            "options": {"max_new_tokens": 200, "seed": 0, "constrain_cot": constrain_cot}}
+            "options": {"max_new_tokens": 200, "seed": 0}}
+    if constrain_cot is not None:  # else the model's default (on for the bundled models)
+        body["options"]["constrain_cot"] = constrain_cot
     if "ego" in row:
         body["ego"] = row["ego"]
     req = urllib.request.Request(server.rstrip("/") + "/v1/plan", data=json.dumps(body).encode(),
@@ -46,8 +49,9 @@ def main():
     ap.add_argument("--out", required=True)
     ap.add_argument("--n", type=int, default=0)
     ap.add_argument("--concurrency", type=int, default=2)
-    ap.add_argument("--constrain-cot", action="store_true",
-                    help="options.constrain_cot: decode within the canonical CoT grammar (docs/server.md)")
+    ap.add_argument("--constrain-cot", action=argparse.BooleanOptionalAction, default=None,
+                    help="options.constrain_cot: decode within the canonical CoT grammar or not "
+                         "(docs/server.md; absent: the server's default for the model)")
     a = ap.parse_args()
     root = os.path.dirname(os.path.abspath(a.dataset))
     with open(a.dataset) as f:
@@ -60,7 +64,8 @@ def main():
     texts = [ans["text"] for ans in answers]
     report = metrics.score(rows, texts)
     server_parse_errors = sum(1 for ans in answers if ans["plan"].get("error"))
-    out = {"dataset": a.dataset, "constrain_cot": a.constrain_cot, "samples": len(rows), "seconds": round(time.time() - t, 1),
+    out = {"dataset": a.dataset, "constrain_cot": a.constrain_cot, "samples": len(rows),
+           "seconds": round(time.time() - t, 1),
            "server_parse_errors": server_parse_errors, "report": report,
            "outputs": [{"token": r["token"], "text": x} for r, x in zip(rows, texts)]}
     with open(a.out, "w") as f:

@@ -103,7 +103,9 @@ impl Pipeline {
         options: &RequestOptions,
         finish: Finish,
     ) -> Result<Sequence, PipelineError> {
-        let constrain = options.constrain_cot.unwrap_or(self.is_demo());
+        let constrain = options
+            .constrain_cot
+            .unwrap_or(self.constrain_cot_by_default);
         let decode = DecodeState::new(self, &prompt.ids, &options.generate, constrain)?;
         let mut cache = self.thinker.text.new_cache();
         let prefilled = self.restore_prefix(&mut cache, &prompt.cuts)?;

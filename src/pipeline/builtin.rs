@@ -92,6 +92,7 @@ impl Pipeline {
             ModelChoice::Mini(dir) => {
                 let mut pipeline = Pipeline::load(&dir.to_string_lossy(), device, opts)?;
                 pipeline.name = MINI_MODEL_NAME.to_string();
+                pipeline.constrain_cot_by_default = true;
                 Ok(pipeline)
             }
             ModelChoice::Checkpoint(model) => Pipeline::load(&model, device, opts),

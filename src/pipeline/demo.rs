@@ -194,6 +194,7 @@ impl Pipeline {
         Ok(Self {
             name: name.to_string(),
             dir: None,
+            constrain_cot_by_default: true,
             eos_token_ids,
             thinker,
             preprocessor: std::sync::Arc::new(preprocessor),

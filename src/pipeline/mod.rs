@@ -69,6 +69,11 @@ pub struct Pipeline {
     pub prefix_cache: prefix_cache::PrefixCache,
     /// The towers' outputs for recent media (a camera frame sent again skips the vision encoder).
     pub encoder_cache: prefix_cache::EncoderCache,
+    /// Whether a request that leaves `constrain_cot` out decodes within the canonical-CoT grammar:
+    /// on for the models that ship with echovla (the demo, whose free output is noise, and
+    /// EchoVLA-mini, trained on that format: constrained, all 300 of its test plans parse, 298 free),
+    /// off for other checkpoints, whose own format the grammar may not admit.
+    pub constrain_cot_by_default: bool,
     grammar: std::sync::OnceLock<Result<CompiledGrammar, String>>,
 }
 
@@ -151,6 +156,7 @@ impl Pipeline {
         Ok(Self {
             name: model_name(model),
             dir: Some(ckpt.dir.clone()),
+            constrain_cot_by_default: false,
             thinker,
             preprocessor: Arc::new(preprocessor),
             eos_token_ids,

@@ -81,7 +81,7 @@ impl Pipeline {
         self.decode(
             prefilled,
             &opts.generate,
-            opts.constrain_cot.unwrap_or(self.is_demo()),
+            opts.constrain_cot.unwrap_or(self.constrain_cot_by_default),
             dump,
             &mut on_text,
         )

@@ -500,7 +500,9 @@ impl DrivingSession {
         let generation = p.decode(
             prefilled,
             &spec.options.generate,
-            spec.options.constrain_cot.unwrap_or(p.is_demo()),
+            spec.options
+                .constrain_cot
+                .unwrap_or(p.constrain_cot_by_default),
             None,
             on_text,
         )?;
