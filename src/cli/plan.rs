@@ -41,7 +41,7 @@ pub struct PlanArgs {
     #[arg(long, value_delimiter = ',', value_parser = parse_kind)]
     pub order: Option<Vec<PartKind>>,
     /// Constrain the output to a grammar: `cot` (the canonical plan format). On by default for the
-    /// demo model; `none` turns it off.
+    /// models that ship with echovla (echovla-mini and the demo); `none` turns it off.
     #[arg(long, value_parser = ["cot", "none"])]
     pub constrain: Option<String>,
     #[command(flatten)]
