@@ -73,14 +73,9 @@ def rendered_views(processor, scenes, k, seed, workers=2):
     import multiprocessing as mp
     jobs = [(sc, int(np.random.SeedSequence([seed, i, j]).generate_state(1)[0]))
             for i, sc in enumerate(scenes) for j in range(k)]
-    _VIEW_PROCESSOR = processor
-    torch_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with mp.get_context("fork").Pool(workers) as pool:
-            flat = pool.map(_render_view, jobs, chunksize=64)
-    finally:
-        torch.set_num_threads(torch_threads)
+    _VIEW_PROCESSOR = processor  # inherited by the forked workers
+    with mp.get_context("fork").Pool(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+        flat = pool.map(_render_view, jobs, chunksize=64)
     return [flat[i * k:(i + 1) * k] for i in range(len(scenes))]
 
 

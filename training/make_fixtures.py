@@ -1,14 +1,14 @@
 """Held-out samples for the Rust tests, the README example and the hand-made "unseen" commands.
 
     python training/make_fixtures.py --model models/echovla-mini --data /work/mini-data4 \
-        --fixtures tests/fixtures/mini --examples models/echovla-mini/examples --unseen-out training/runs/mini17/unseen
+        --fixtures tests/fixtures/mini --examples models/echovla-mini/examples --unseen-out training/runs/mini19/unseen
 
 1. tests/fixtures/mini/: ≤ 12 samples of the *test* split (phrasings and voices never trained on), chosen
    by a fixed rule: for each role (a left turn triple — normal, urgent, hesitant of the same scene and
    command —, a right turn, a stop, a go-straight, a lane change to the left, a pull-over), the first test
    sample (in manifest order) with that ground truth whose greedy plan by the shipped model (transformers)
-   has the right meta action and a parseable trajectory (if none of the first MAX_TRIES has, the first one, flagged
-   model_meta_action_ok: false). The model's transformers output is stored beside the ground truth, so a Rust
+   has the right meta action and a parseable trajectory (if none of the first MAX_TRIES has, the first
+   one, flagged model_meta_action_ok: false). The model's transformers output is stored beside the ground truth, so a Rust
    test can also compare text. samples.jsonl: token, image, audio, ego?, emotion, meta_action, command,
    trajectory (GT), arousal (acoustic), hf_text (the model's greedy answer under transformers), role.
 2. models/echovla-mini/examples/: one camera frame + an urgent "turn left" WAV (a train-split voice, a new scene).
@@ -97,8 +97,8 @@ def fixtures(model, proc, root, out, split="test", roles=None, append=False):
             tried += 1
             # the model's answer names the ground truth's meta action and its trajectory parses (the Rust
             # tests require both of every fixture)
-            ok = all(metrics.parse(t)["meta_action"] == r["meta_action"] and metrics.parse(t)["trajectory"]
-                     for t, r in zip(texts, group))
+            ok = all(p["meta_action"] == r["meta_action"] and p["trajectory"]
+                     for p, r in zip(map(metrics.parse, texts), group))
             if ok or tried == MAX_TRIES:
                 break
         if first is None:

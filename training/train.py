@@ -154,6 +154,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    if args.rerender > 0 and args.views > 0:
+        ap.error("--rerender and --views both replace a sample's picture: choose one")
 
     t_start = time.time()
     torch.set_num_threads(args.threads)
