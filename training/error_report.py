@@ -7,7 +7,9 @@
 one of four classes by whether the command named in "Audio analysis" is the one spoken (heard) and the
 meta action is right; the scene line (targets since run mini17) is checked field by field against the
 scene (`Scene: <view>; speed <v> m/s`), and L2 (uniad average, waypoints 2/4/6) is broken down by scene
-kind and command.
+kind and command. "every line right" are the answers whose scene, command, emotion and meta action are all
+right: their L2 is what the decoder loses in writing the waypoints of a case it has read right (the
+target of training/drills.py), and "exact" counts those whose waypoints are the ground truth's.
 """
 
 import argparse
@@ -39,6 +41,7 @@ def report(rows, texts):
     l2 = collections.defaultdict(list)
     scene_parts = collections.Counter()
     wrong_meta = []
+    exact = 0
     for row, text in zip(rows, texts):
         p = metrics.parse(text)
         m = HEARD.search(text)
@@ -56,8 +59,12 @@ def report(rows, texts):
         if p["trajectory"] is None:
             continue
         e = l2_avg(p["trajectory"], row["trajectory"])
-        for key in ("all", cls, "scene: " + world.scene_view(row["scene"]), "command: " + row["maneuver"],
-                    "emotion: " + row["emotion"]):
+        keys = ["all", cls, "scene: " + world.scene_view(row["scene"]), "command: " + row["maneuver"],
+                "emotion: " + row["emotion"]]
+        if heard and meta_ok and p["scene"] == want_scene and p["emotion"] == row["emotion"]:
+            keys.append("every line right")
+            exact += all(math.dist(g, w) < 0.005 for g, w in zip(p["trajectory"], row["trajectory"]))
+        for key in keys:
             l2[key].append(e)
         if not meta_ok:
             wrong_meta.append({"token": row["token"], "scene": world.scene_view(row["scene"]),
@@ -65,6 +72,7 @@ def report(rows, texts):
                                "heard": heard, "want": row["meta_action"], "got": p["meta_action"],
                                "seen": p["scene"], "l2": round(e, 2)})
     return {"classes": dict(classes), "scene_line": dict(scene_parts),
+            "every_line_right": {"answers": len(l2["every line right"]), "waypoints_exact": exact},
             "l2_avg_m": {k: {"n": len(v), "mean": mean(v), "median": round(sorted(v)[len(v) // 2], 3)}
                          for k, v in sorted(l2.items())},
             "wrong_meta_actions": wrong_meta}
@@ -90,6 +98,7 @@ def main():
             json.dump(rep, f, indent=1)
     print("classes:", rep["classes"])
     print("scene line:", rep["scene_line"])
+    print("every line right:", rep["every_line_right"])
     for k, v in rep["l2_avg_m"].items():
         print(f"L2 {k:52s} n={v['n']:4d} mean {v['mean']:.2f} median {v['median']:.2f}")
     print(f"wrong meta actions ({len(rep['wrong_meta_actions'])}):")

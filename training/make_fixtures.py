@@ -60,9 +60,9 @@ def plan_text(model, proc, root, row):
 
 def copy_sample(row, root, out, role, text):
     for key in ("image", "audio"):
-        dst = os.path.join(out, os.path.basename(row[key]))
-        if not os.path.exists(dst):
-            shutil.copy(os.path.join(root, row[key]), dst)
+        # always copied: a file left from older data under the same name would not match the row
+        # (val-00003/4's WAVs and val-00004.jpg had stayed from the data set of commit 6c0147d)
+        shutil.copy(os.path.join(root, row[key]), os.path.join(out, os.path.basename(row[key])))
     keep = {k: row[k] for k in ("token", "emotion", "meta_action", "command", "trajectory", "arousal", "objects",
                                 "phrasing", "voice", "scene", "planned_speed_mps") if k in row}
     if "ego" in row:
@@ -83,6 +83,10 @@ ROLES_VAL = [
 def fixtures(model, proc, root, out, split="test", roles=None, append=False):
     rows = train.read_jsonl(os.path.join(root, f"{split}.jsonl"))
     os.makedirs(out, exist_ok=True)
+    if not append:  # the media of earlier fixtures go: samples.jsonl is rewritten and names only the new ones
+        for name in os.listdir(out):
+            if name.endswith((".wav", ".jpg")):
+                os.remove(os.path.join(out, name))
     chosen = []
     for role, want, size in roles or ROLES:
         first = None

@@ -66,6 +66,15 @@ def modulate(points, emotion):
     return [tuple(p) for p in json.loads(out)["waypoints"]]
 
 
+def emotion_trajectory(points, constrained, emotion):
+    """The target's six waypoints: world.plan's path stretched by the emotion's length factor, then the
+    paper's modulation (rounded to the CoT's centimetres)."""
+    f = world.EMOTION_LENGTH[emotion]
+    if constrained:
+        f = min(f, 1.0)  # a red light, a close lead vehicle or a stop: an urgent voice does not go farther
+    return [(round(x, 2), round(y, 2)) for x, y in modulate(points(f), emotion)[1:]]
+
+
 def draw_triple(split, index, seed, **overrides):
     """All random choices of one triple, from its own RNG; `overrides` replace drawn values afterwards
     (hand-made samples: maneuver, scene, phrasing, voice, rate, pitch, ego_speed)."""
@@ -110,10 +119,7 @@ def make_triple(args):
         if emo != "normal":
             augment(os.path.join(out, normal_rel), emo, d["aug_seed"] + k, os.path.join(out, audio_rel))
         a = arousal(os.path.join(out, audio_rel))
-        f = world.EMOTION_LENGTH[emo]
-        if constrained:
-            f = min(f, 1.0)  # a red light, a close lead vehicle or a stop: an urgent voice does not go farther
-        traj = [(round(x, 2), round(y, 2)) for x, y in modulate(points(f), emo)[1:]]
+        traj = emotion_trajectory(points, constrained, emo)
         canonical = world.CANONICAL[d["maneuver"]]
         target = world.cot_text(world.scene_text(d["scene"], speed, ego is None), canonical, emo, a, meta, traj)
         token = f"{base}-{emo}"

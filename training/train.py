@@ -31,6 +31,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import build_model  # noqa: E402
 import data  # noqa: E402
+import drills  # noqa: E402
 import metrics  # noqa: E402
 import pretrain_audio  # noqa: E402
 import shared_prefix  # noqa: E402
@@ -151,6 +152,8 @@ def main():
     ap.add_argument("--views", type=int, default=0,
                     help="extra pictures of each training scene rendered before training; a scene's samples "
                          "cycle through its original and these (data.rendered_views; cached beside the data)")
+    ap.add_argument("--drills", type=int, default=0,
+                    help="text-only planner drills per step, loss on the meta action and trajectory (drills.py)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -196,6 +199,7 @@ def main():
             first.setdefault(r["image"], it["pixel_values"])
         views = {p: [first[p]] + extra[i] for i, p in enumerate(paths)}
     view_turn = {}
+    drill_maker = drills.Drills(processor.tokenizer, train_rows, args.seed) if args.drills > 0 else None
     val_clips = ([v["features"] for v in val], [r["phrasing"] for r in val_rows])  # the tower's own check
     val = val[: args.val_n]
     t_prep = time.time() - t_start
@@ -296,7 +300,14 @@ def main():
                 parts["spot"] = args.ctc / args.aux * ctc_head.bow_loss(pooled["audio_seq"], said)
             aux_loss = sum(parts.values())
             aux_ema = {k: v.item() if k not in aux_ema else 0.9 * aux_ema[k] + 0.1 * v.item() for k, v in parts.items()}
-        loss = lm_loss + args.aux * aux_loss
+        drill_loss = torch.zeros(())
+        if drill_maker is not None:
+            d_ids, d_attn, d_labels, made = drill_maker.batch(args.drills, pad)
+            if step == 0:
+                whole = processor.tokenizer(made[0]["text"], add_special_tokens=False)["input_ids"]
+                assert whole == made[0]["ids"], "a drill's two parts tokenize differently from its text"
+            drill_loss = drills.loss(model, d_ids, d_attn, d_labels)
+        loss = lm_loss + args.aux * aux_loss + drill_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(list(model.parameters()) + list(heads.parameters()), 1.0)
@@ -306,7 +317,8 @@ def main():
         run_loss = lm_loss.item() if run_loss is None else 0.9 * run_loss + 0.1 * lm_loss.item()
         if step % 10 == 0 or step == 1:
             e = {"step": step, "samples": seen, "loss": round(lm_loss.item(), 5), "loss_ema": round(run_loss, 5),
-                 "aux_loss": round(aux_loss.item(), 4), "aux_ema": {k: round(v, 3) for k, v in aux_ema.items()},
+                 "aux_loss": round(aux_loss.item(), 4), "drill_loss": round(drill_loss.item(), 5),
+                 "aux_ema": {k: round(v, 3) for k, v in aux_ema.items()},
                  "grad_norm": round(float(gn), 4), "lr": opt.param_groups[0]["lr"],
                  "elapsed_s": round(time.time() - t_start, 1),
                  "s_per_sample": round((time.time() - t_train) / seen, 4)}
