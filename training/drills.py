@@ -14,8 +14,9 @@ from the text: the `Meta action:` and `Trajectory:` lines and <|im_end|>. The sc
 emotion and arousal lines are context, not targets (they must come from the media, which a drill has
 not got). A drill costs a short decoder pass, no tower.
 
-Run mini20 (`--drills 8`, training/README.md): no better waypoints on the answers that it and mini19 both
-read right, and worse perception in 10 % fewer steps; not shipped, default off.
+Run mini20 (`--drills 8`, training/README.md): against a same-day control without drills (mini21), better
+waypoints where both read every line right (L2 0.27 against 0.60 m), the same meta action; not shipped,
+default off.
 """
 
 import random
