@@ -94,21 +94,30 @@ def answer_ids(processor, target):
     return processor.tokenizer(target + "<|im_end|>", add_special_tokens=False)["input_ids"]
 
 
-def collate(items, pad_id):
-    """items: dicts with ids (prompt+answer), n_prompt, pixel_values, grid, features ([128, n])."""
+def pad_ids(items, pad_id):
+    """items: dicts with ids and n_prompt. Right-padded input_ids, attention mask and labels (the ids from
+    n_prompt on, IGNORE elsewhere), each [B, T]."""
     T = max(len(it["ids"]) for it in items)
-    F = max(it["features"].shape[1] for it in items)
     B = len(items)
     input_ids = torch.full((B, T), pad_id, dtype=torch.long)
     attn = torch.zeros((B, T), dtype=torch.long)
     labels = torch.full((B, T), IGNORE, dtype=torch.long)
-    feats = torch.zeros((B, 128, F), dtype=torch.float32)
-    fmask = torch.zeros((B, F), dtype=torch.long)
     for i, it in enumerate(items):
         ids = torch.tensor(it["ids"], dtype=torch.long)
         input_ids[i, : len(ids)] = ids
         attn[i, : len(ids)] = 1
         labels[i, it["n_prompt"]: len(ids)] = ids[it["n_prompt"]:]
+    return input_ids, attn, labels
+
+
+def collate(items, pad_id):
+    """items: dicts with ids (prompt+answer), n_prompt, pixel_values, grid, features ([128, n])."""
+    input_ids, attn, labels = pad_ids(items, pad_id)
+    F = max(it["features"].shape[1] for it in items)
+    B = len(items)
+    feats = torch.zeros((B, 128, F), dtype=torch.float32)
+    fmask = torch.zeros((B, F), dtype=torch.long)
+    for i, it in enumerate(items):
         n = it["features"].shape[1]
         feats[i, :, :n] = it["features"].float()
         fmask[i, :n] = 1

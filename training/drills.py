@@ -23,6 +23,7 @@ import random
 
 import torch
 
+import data
 import synth
 import world
 from data import IGNORE
@@ -67,16 +68,7 @@ class Drills:
 
     def batch(self, n, pad_id):
         drills = [self.sample() for _ in range(n)]
-        T = max(len(d["ids"]) for d in drills)
-        ids = torch.full((n, T), pad_id, dtype=torch.long)
-        attn = torch.zeros((n, T), dtype=torch.long)
-        labels = torch.full((n, T), IGNORE, dtype=torch.long)
-        for i, d in enumerate(drills):
-            t = torch.tensor(d["ids"], dtype=torch.long)
-            ids[i, : len(t)] = t
-            attn[i, : len(t)] = 1
-            labels[i, d["n_prompt"]: len(t)] = t[d["n_prompt"]:]
-        return ids, attn, labels, drills
+        return (*data.pad_ids(drills, pad_id), drills)
 
 
 def loss(model, ids, attn, labels):
