@@ -34,6 +34,7 @@ import data  # noqa: E402
 import drills  # noqa: E402
 import metrics  # noqa: E402
 import pretrain_audio  # noqa: E402
+import pretrain_vision  # noqa: E402
 import shared_prefix  # noqa: E402
 
 
@@ -144,6 +145,8 @@ def main():
     ap.add_argument("--pretrain-min", type=float, default=0.0,
                     help="minutes of audio-tower CTC pretraining before the fine-tune (pretrain_audio.py; in --budget-min)")
     ap.add_argument("--pretrain-batch", type=int, default=32)
+    ap.add_argument("--pretrain-vision-min", type=float, default=0.0,
+                    help="minutes of vision-tower pretraining on the scene facts before the fine-tune (pretrain_vision.py)")
     ap.add_argument("--pretrain-lr", type=float, default=2e-3)
     ap.add_argument("--warp", action="store_true", help="mel-axis warping of the pretraining clips (pretrain_audio.freq_warp)")
     ap.add_argument("--ctc", type=float, default=0.0, help="weight of the CTC loss during the fine-tune (0: off)")
@@ -152,6 +155,9 @@ def main():
     ap.add_argument("--views", type=int, default=0,
                     help="extra pictures of each training scene rendered before training; a scene's samples "
                          "cycle through its original and these (data.rendered_views; cached beside the data)")
+    ap.add_argument("--views-seed", type=int, default=0,
+                    help="seed of the --views renderings (part of the data, like synth.py's seed: runs of other "
+                         "--seed values share them and their cache)")
     ap.add_argument("--drills", type=int, default=0,
                     help="text-only planner drills per step, loss on the meta action and trajectory (drills.py)")
     ap.add_argument("--seed", type=int, default=0)
@@ -188,11 +194,11 @@ def main():
     if args.views > 0:
         scene_of = {r["image"]: r["scene"] for r in train_rows}
         paths = sorted(scene_of)
-        vcache = os.path.join(args.data, f"views-{build_model.MAX_PIXELS}-{len(paths)}-{args.views}-{args.seed}.pt")
+        vcache = os.path.join(args.data, f"views-{build_model.MAX_PIXELS}-{len(paths)}-{args.views}-{args.views_seed}.pt")
         if os.path.exists(vcache):
             extra = torch.load(vcache)
         else:
-            extra = data.rendered_views(processor, [scene_of[p] for p in paths], args.views, args.seed)
+            extra = data.rendered_views(processor, [scene_of[p] for p in paths], args.views, args.views_seed)
             torch.save(extra, vcache)
         first = {}
         for it, r in zip(train, train_rows):
@@ -201,7 +207,7 @@ def main():
     view_turn = {}
     drill_maker = drills.Drills(processor.tokenizer, train_rows, args.seed) if args.drills > 0 else None
     val_clips = ([v["features"] for v in val], [r["phrasing"] for r in val_rows])  # the tower's own check
-    val = val[: args.val_n]
+    val_all, val = val, val[: args.val_n]
     t_prep = time.time() - t_start
     n_params = sum(p.numel() for p in model.parameters())
     lens = [len(it["ids"]) for it in train]
@@ -219,14 +225,35 @@ def main():
                                  "image": torch.nn.Linear(hidden, 4 + 3 + 4), "ctc": ctc_head})
     logf = open(os.path.join(args.run, "log.jsonl"), "w")
     pre_log, t_pre = [], 0.0
+
+    def plog(e):
+        logf.write(json.dumps(e) + "\n")
+        logf.flush()
+        print(json.dumps(e), flush=True)
+
+    vis_log, t_vis = [], 0.0
+    if args.pretrain_vision_min > 0:
+        t0 = time.time()
+        facts = [k for k, _ in AUX_IMAGE]
+        label_of = {r["image"]: [it["aux"][k] for k in facts] for it, r in zip(train, train_rows)}
+        first = {}
+        for it, r in zip(train, train_rows):
+            first.setdefault(r["image"], it["pixel_values"])
+        paths = sorted(first)
+        pictures = [views[p] if views else [first[p]] for p in paths]
+        val_first = {}
+        for it, r in zip(val_all, val_rows):
+            val_first.setdefault(r["image"], (it["pixel_values"], [aux_labels(r)[k] for k in facts]))
+        val_px = torch.stack([v[0] for v in val_first.values()])
+        val_y = torch.tensor([v[1] for v in val_first.values()])
+        vis_log = pretrain_vision.pretrain_vision(
+            model, heads["image"], pictures, torch.tensor([label_of[p] for p in paths]), train[0]["grid"],
+            args.pretrain_vision_min, seed=args.seed, log=plog, val=(val_px, val_y), every=200)
+        t_vis = time.time() - t0
+        print(f"vision pretraining {t_vis:.0f} s, validation pictures with every scene fact right: "
+              f"{vis_log[-1]['val_all_right']}", flush=True)
     if args.pretrain_min > 0:
         t0 = time.time()
-
-        def plog(e):
-            logf.write(json.dumps(e) + "\n")
-            logf.flush()
-            print(json.dumps(e), flush=True)
-
         pre_log = pretrain_audio.pretrain_audio(
             model, ctc_head, [it["features"] for it in train], [r["phrasing"] for r in train_rows],
             args.pretrain_min, batch=args.pretrain_batch, lr=args.pretrain_lr, seed=args.seed, log=plog,
@@ -344,6 +371,9 @@ def main():
         "samples_seen": seen, "epochs": round(seen / len(train), 3), "final_loss_ema": run_loss,
         "preprocess_s": round(t_prep, 1), "audio_pretrain_s": round(t_pre, 1),
         "audio_pretrain_steps": pre_log[-1]["pretrain_step"] if pre_log else 0,
+        "vision_pretrain_s": round(t_vis, 1),
+        "vision_pretrain_steps": vis_log[-1]["vision_step"] if vis_log else 0,
+        "vision_pretrain_val_all_right": vis_log[-1].get("val_all_right") if vis_log else None,
         "val_phoneme_error_rate_words_exact_end": val_per,
         "train_s": round(train_s, 1), "val_decode_s": round(eval_s, 1),
         "total_s": round(time.time() - t_start, 1), "torch": torch.__version__, "val": report,
