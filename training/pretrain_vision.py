@@ -9,6 +9,9 @@ its own, batches of pictures with no decoder, give it outputs from which those f
 The head is train.py's auxiliary image head (a linear layer on the mean of the tower's output tokens, the
 embeddings the decoder reads), so the fine-tune goes on with the same head. The pictures are each training
 scene's original and its --views renderings, drawn uniformly.
+
+Runs mini22 and mini23 (`--pretrain-vision-min 3`, training/README.md): scene line right on 88 % and 100 % of
+the test answers; not shipped (their L2 0.78 / 0.95 m against the shipped mini19's 0.67 m), default off.
 """
 
 import math
