@@ -190,6 +190,9 @@ def main():
         train = preprocess(processor, args.data, train_rows, images)
         val = preprocess(processor, args.data, val_rows, images)
         torch.save((train, val), cache)
+    first = {}  # training image path -> its pixel values as preprocessed
+    for it, r in zip(train, train_rows):
+        first.setdefault(r["image"], it["pixel_values"])
     views = {}  # training image path -> [original, view 1 .. view K] pixel values, used in turn
     if args.views > 0:
         scene_of = {r["image"]: r["scene"] for r in train_rows}
@@ -200,9 +203,6 @@ def main():
         else:
             extra = data.rendered_views(processor, [scene_of[p] for p in paths], args.views, args.views_seed)
             torch.save(extra, vcache)
-        first = {}
-        for it, r in zip(train, train_rows):
-            first.setdefault(r["image"], it["pixel_values"])
         views = {p: [first[p]] + extra[i] for i, p in enumerate(paths)}
     view_turn = {}
     drill_maker = drills.Drills(processor.tokenizer, train_rows, args.seed) if args.drills > 0 else None
@@ -236,9 +236,6 @@ def main():
         t0 = time.time()
         facts = [k for k, _ in AUX_IMAGE]
         label_of = {r["image"]: [it["aux"][k] for k in facts] for it, r in zip(train, train_rows)}
-        first = {}
-        for it, r in zip(train, train_rows):
-            first.setdefault(r["image"], it["pixel_values"])
         paths = sorted(first)
         pictures = [views[p] if views else [first[p]] for p in paths]
         val_first = {}
