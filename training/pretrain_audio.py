@@ -173,20 +173,26 @@ def per(model, head, feats_list, texts, batch=32, words_too=False):
     return errs / max(1, total)
 
 
-def pretrain_audio(model, head, feats, texts, minutes, batch=32, lr=2e-3, warmup=50, seed=0, log=None,
-                   val=None, every=100, bow=1.0, warp=False):
-    """Train the audio tower + CTC head for `minutes` of wall clock (cosine over the time). Returns the log.
-    warp: also perturb each clip's mel axis (freq_warp) before the SpecAugment masks."""
-    rng = random.Random(seed)
-    params = list(model.model.audio_tower.parameters()) + list(head.parameters())
+def timed_training(params, n_items, minutes, batch, lr, warmup, rng, batch_loss, fields, step_key, log=None,
+                   end_fields=None):
+    """The towers' pretraining loop (this one's and pretrain_vision's): AdamW on `params` over shuffled batches
+    of item indices for `minutes` of wall clock, the lr warmed up over `warmup` steps then cosine over the time,
+    gradients clipped at 1. batch_loss(idx) -> (loss, extra); every 20 steps a log entry {step_key: step,
+    **fields(step, loss, extra, loss_ema, lr, elapsed_s)}; end_fields() -> fields added to the last entry.
+    Returns the log entries."""
     opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.98), weight_decay=0.01)
     t0 = time.time()
     budget = minutes * 60
     order, step, ema, entries = [], 0, None, []
-    model.train()
+
+    def emit(e):
+        entries.append(e)
+        if log:
+            log(e)
+
     while time.time() - t0 < budget:
         if len(order) < batch:
-            perm = list(range(len(feats)))
+            perm = list(range(n_items))
             rng.shuffle(perm)
             order += perm
         idx, order = order[:batch], order[batch:]
@@ -194,10 +200,7 @@ def pretrain_audio(model, head, feats, texts, minutes, batch=32, lr=2e-3, warmup
         cur = lr * (step + 1) / warmup if step < warmup else lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * u)))
         for g in opt.param_groups:
             g["lr"] = cur
-        seqs = tower_outputs(model, [spec_augment(freq_warp(feats[i], rng) if warp else feats[i], rng) for i in idx])
-        ctc = head.loss(seqs, [texts[i] for i in idx])
-        spot = head.bow_loss(seqs, [texts[i] for i in idx])
-        loss = ctc + bow * spot
+        loss, extra = batch_loss(idx)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -205,15 +208,33 @@ def pretrain_audio(model, head, feats, texts, minutes, batch=32, lr=2e-3, warmup
         step += 1
         ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
         if step % 20 == 0 or step == 1:
-            e = {"pretrain_step": step, "ctc": round(ctc.item(), 4), "spot": round(spot.item(), 4),
-                 "loss_ema": round(ema, 4), "lr": cur, "elapsed_s": round(time.time() - t0, 1)}
-            if val is not None and step % every == 0:
-                e["val_per"], e["val_words_exact"] = (round(v, 4) for v in per(model, head, *val, words_too=True))
-            entries.append(e)
-            if log:
-                log(e)
-    e = {"pretrain_step": step, "loss_ema": round(ema, 4), "elapsed_s": round(time.time() - t0, 1), "end": True}
-    entries.append(e)
-    if log:
-        log(e)
+            emit({step_key: step, **fields(step, loss, extra, ema, cur, round(time.time() - t0, 1))})
+    e = {step_key: step, "loss_ema": round(ema, 4), "elapsed_s": round(time.time() - t0, 1), "end": True}
+    emit({**e, **(end_fields() if end_fields else {})})
     return entries
+
+
+def pretrain_audio(model, head, feats, texts, minutes, batch=32, lr=2e-3, warmup=50, seed=0, log=None,
+                   val=None, every=100, bow=1.0, warp=False):
+    """Train the audio tower + CTC head for `minutes` of wall clock (cosine over the time). Returns the log.
+    warp: also perturb each clip's mel axis (freq_warp) before the SpecAugment masks."""
+    rng = random.Random(seed)
+    params = list(model.model.audio_tower.parameters()) + list(head.parameters())
+
+    def batch_loss(idx):
+        seqs = tower_outputs(model, [spec_augment(freq_warp(feats[i], rng) if warp else feats[i], rng) for i in idx])
+        ctc = head.loss(seqs, [texts[i] for i in idx])
+        spot = head.bow_loss(seqs, [texts[i] for i in idx])
+        return ctc + bow * spot, (ctc, spot)
+
+    def fields(step, loss, parts, ema, cur, elapsed):
+        ctc, spot = parts
+        e = {"ctc": round(ctc.item(), 4), "spot": round(spot.item(), 4), "loss_ema": round(ema, 4), "lr": cur,
+             "elapsed_s": elapsed}
+        if val is not None and step % every == 0:
+            e["val_per"], e["val_words_exact"] = (round(v, 4) for v in per(model, head, *val, words_too=True))
+        return e
+
+    model.train()
+    return timed_training(params, len(feats), minutes, batch, lr, warmup, rng, batch_loss, fields, "pretrain_step",
+                          log)

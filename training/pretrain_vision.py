@@ -14,11 +14,11 @@ Runs mini22 and mini23 (`--pretrain-vision-min 3`, training/README.md): scene li
 the test answers; not shipped (their L2 0.78 / 0.95 m against the shipped mini19's 0.67 m), default off.
 """
 
-import math
 import random
-import time
 
 import torch
+
+import pretrain_audio
 
 # the image head's output slices: train.py's AUX_IMAGE order (intersection 4, light 3, lead 4)
 SLICES = {"intersection_m": slice(0, 4), "light": slice(4, 7), "lead_m": slice(7, 11)}
@@ -60,42 +60,21 @@ def pretrain_vision(model, head, pictures, labels, grid, minutes, batch=64, lr=2
     labels [N, 3]). Returns the log entries."""
     rng = random.Random(f"vision/{seed}")
     params = list(model.model.visual.parameters()) + list(head.parameters())
-    opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.98), weight_decay=0.01)
-    t0 = time.time()
-    budget = minutes * 60
-    order, step, ema, entries = [], 0, None, []
-    model.train()
-    while time.time() - t0 < budget:
-        if len(order) < batch:
-            perm = list(range(len(pictures)))
-            rng.shuffle(perm)
-            order += perm
-        idx, order = order[:batch], order[batch:]
-        u = min(1.0, (time.time() - t0) / budget)
-        cur = lr * (step + 1) / warmup if step < warmup else lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * u)))
-        for g in opt.param_groups:
-            g["lr"] = cur
+
+    def batch_loss(idx):
         px = torch.stack([rng.choice(pictures[i]) for i in idx])
-        loss, right = loss_and_hits(head, pooled_outputs(model, px, grid), labels[idx])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        step += 1
-        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
-        if step % 20 == 0 or step == 1:
-            e = {"vision_step": step, "loss": round(loss.item(), 4), "loss_ema": round(ema, 4),
-                 "batch_all_right": round(right.float().mean().item(), 3), "lr": cur,
-                 "elapsed_s": round(time.time() - t0, 1)}
-            if val is not None and step % every == 0:
-                e["val_all_right"] = round(accuracy(model, head, val[0], grid, val[1]), 4)
-            entries.append(e)
-            if log:
-                log(e)
-    e = {"vision_step": step, "loss_ema": round(ema, 4), "elapsed_s": round(time.time() - t0, 1), "end": True}
-    if val is not None:
-        e["val_all_right"] = round(accuracy(model, head, val[0], grid, val[1]), 4)
-    entries.append(e)
-    if log:
-        log(e)
-    return entries
+        return loss_and_hits(head, pooled_outputs(model, px, grid), labels[idx])
+
+    def fields(step, loss, right, ema, cur, elapsed):
+        e = {"loss": round(loss.item(), 4), "loss_ema": round(ema, 4),
+             "batch_all_right": round(right.float().mean().item(), 3), "lr": cur, "elapsed_s": elapsed}
+        if val is not None and step % every == 0:
+            e["val_all_right"] = round(accuracy(model, head, val[0], grid, val[1]), 4)
+        return e
+
+    def end_fields():
+        return {"val_all_right": round(accuracy(model, head, val[0], grid, val[1]), 4)} if val is not None else {}
+
+    model.train()
+    return pretrain_audio.timed_training(params, len(pictures), minutes, batch, lr, warmup, rng, batch_loss, fields,
+                                         "vision_step", log, end_fields)
