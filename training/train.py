@@ -160,6 +160,8 @@ def main():
                          "--seed values share them and their cache)")
     ap.add_argument("--drills", type=int, default=0,
                     help="text-only planner drills per step, loss on the meta action and trajectory (drills.py)")
+    ap.add_argument("--drill-focus", type=float, default=0.0,
+                    help="probability that a drill is a decision case picked by its last loss (drills.py)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -205,7 +207,7 @@ def main():
             torch.save(extra, vcache)
         views = {p: [first[p]] + extra[i] for i, p in enumerate(paths)}
     view_turn = {}
-    drill_maker = drills.Drills(processor.tokenizer, train_rows, args.seed) if args.drills > 0 else None
+    drill_maker = drills.Drills(processor.tokenizer, train_rows, args.seed, args.drill_focus) if args.drills > 0 else None
     val_clips = ([v["features"] for v in val], [r["phrasing"] for r in val_rows])  # the tower's own check
     val_all, val = val, val[: args.val_n]
     t_prep = time.time() - t_start
@@ -330,7 +332,8 @@ def main():
             if step == 0:
                 whole = processor.tokenizer(made[0]["text"], add_special_tokens=False)["input_ids"]
                 assert whole == made[0]["ids"], "a drill's two parts tokenize differently from its text"
-            drill_loss = drills.loss(model, d_ids, d_attn, d_labels)
+            drill_loss, per_drill = drills.loss(model, d_ids, d_attn, d_labels)
+            drill_maker.record(made, per_drill)
         loss = lm_loss + args.aux * aux_loss + drill_loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
