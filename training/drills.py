@@ -23,7 +23,8 @@ distribution but picked among all decision cases (every scene the world draws ×
 assumed × emotion: 2340), weighted by the case's last drill loss (a running mean; a case never drilled
 weighs as much as the first drills' loss, so every case comes up early). The world's rare cases — about
 0.2 % of the draws each, like a lane change at a red light — come up a dozen times per run under the
-world's distribution, and the decoder wrote their neighbours' waypoints.
+world's distribution, and the decoder wrote their neighbours' waypoints. Run mini25 (`--drill-focus 0.5`,
+training/README.md) ran on a slow host and did not learn the scene; not shipped, default off.
 """
 
 import random
