@@ -167,6 +167,8 @@ def main():
     args = ap.parse_args()
     if args.rerender > 0 and args.views > 0:
         ap.error("--rerender and --views both replace a sample's picture: choose one")
+    if not 0.0 <= args.drill_focus <= 1.0 or (args.drill_focus > 0 and args.drills == 0):
+        ap.error("--drill-focus is a probability in [0, 1] and needs --drills N")
 
     t_start = time.time()
     torch.set_num_threads(args.threads)
@@ -207,7 +209,8 @@ def main():
             torch.save(extra, vcache)
         views = {p: [first[p]] + extra[i] for i, p in enumerate(paths)}
     view_turn = {}
-    drill_maker = drills.Drills(processor.tokenizer, train_rows, args.seed, args.drill_focus) if args.drills > 0 else None
+    drill_maker = (drills.Drills(processor.tokenizer, train_rows, args.seed, args.drill_focus)
+                   if args.drills > 0 else None)
     val_clips = ([v["features"] for v in val], [r["phrasing"] for r in val_rows])  # the tower's own check
     val_all, val = val, val[: args.val_n]
     t_prep = time.time() - t_start
