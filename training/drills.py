@@ -39,24 +39,11 @@ from data import IGNORE
 DECISION = "Meta action:"
 
 
-def all_scenes():
-    """Every scene world.sample_scene draws: an intersection (distance × light) or an open road (a lead car
-    at a distance, or none)."""
-    inter = [{"intersection_m": d, "light": light, "lead_m": None}
-             for d in world.INTERSECTION_DISTANCES for light in ("none", "green", "red")]
-    road = [{"intersection_m": None, "light": "none", "lead_m": lead} for lead in [None] + world.LEAD_DISTANCES]
-    return inter + road
-
-
 def all_cases():
     """Every decision case of a drill: (scene, maneuver, speed, assumed, emotion)."""
     speeds = [(v, False) for v in world.EGO_SPEEDS] + [(world.DEFAULT_SPEED, True)]
-    return [(scene, m, v, assumed, e) for scene in all_scenes() for m in world.MANEUVERS for v, assumed in speeds
-            for e in synth.EMOTIONS]
-
-
-def case_key(scene, maneuver, speed, assumed, emotion):
-    return (scene["intersection_m"], scene["light"], scene["lead_m"], maneuver, speed, assumed, emotion)
+    return [(scene, m, v, assumed, e) for scene in world.all_scenes() for m in world.MANEUVERS
+            for v, assumed in speeds for e in synth.EMOTIONS]
 
 
 class Drills:

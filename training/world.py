@@ -20,6 +20,7 @@ LEAD_SPEED = 6.0            # every lead vehicle in this world drives at 6 m/s
 LEAD_DISTANCES = [12.0, 20.0, 30.0]
 LEAD_LEN, LEAD_WID = 4.5, 1.9
 INTERSECTION_DISTANCES = [6.0, 10.0, 14.0]
+LIGHTS = ["none", "green", "red"]  # an intersection's overhead light (an open road has none)
 EGO_SPEEDS = [4.0, 6.0, 8.0, 10.0, 12.0]
 DEFAULT_SPEED = 8.0         # the speed a request without an ego state is planned at
 TURN_SPEED = 5.0
@@ -178,10 +179,18 @@ def sample_scene(rng, maneuver):
     p_inter = {"left": 0.8, "right": 0.8, "follow": 0.2}.get(maneuver, 0.45)
     if rng.random() < p_inter:
         return {"intersection_m": rng.choice(INTERSECTION_DISTANCES),
-                "light": rng.choice(["none", "green", "red"]), "lead_m": None}
+                "light": rng.choice(LIGHTS), "lead_m": None}
     p_lead = 0.85 if maneuver == "follow" else 0.5
     lead = rng.choice(LEAD_DISTANCES) if rng.random() < p_lead else None
     return {"intersection_m": None, "light": "none", "lead_m": lead}
+
+
+def all_scenes():
+    """Every scene sample_scene draws: an intersection (distance × light) or an open road (a lead car at a
+    distance, or none)."""
+    inter = [{"intersection_m": d, "light": light, "lead_m": None} for d in INTERSECTION_DISTANCES for light in LIGHTS]
+    road = [{"intersection_m": None, "light": "none", "lead_m": lead} for lead in [None] + LEAD_DISTANCES]
+    return inter + road
 
 
 # ---------------------------------------------------------------- planner
