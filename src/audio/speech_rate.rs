@@ -16,7 +16,7 @@
 //! divides the span by r and keeps the nuclei, so the rate follows r as long as the count holds.
 //! docs/arousal.md has the measurement behind the settings: on twelve espeak-ng commands the count
 //! equals the number of syllables of the text, and stretching by 0.7–1.4 scales the rate by r
-//! within −11 % … +13 %.
+//! within −11 % … +17 %.
 //!
 //! [`SpeechRate::tempo_bpm`] expresses the rate as beats per minute with one beat per
 //! `syllables_per_beat` nuclei (default 2: English alternates stressed and unstressed syllables, so
@@ -40,9 +40,10 @@ pub struct SpeechRateConfig {
     pub min_dip_db: f64,
     /// How far (in seconds) from a peak a voiced pitch frame may be for the peak to count.
     pub voicing_tolerance_s: f64,
-    /// The pitch tracker that decides voicing. Its threshold is looser than the F0 feature's (0.15):
-    /// a vowel next to a consonant, or one that WSOLA has stretched, is often less periodic than
-    /// YIN's default asks, and the median-loudness rule already keeps noise peaks out.
+    /// The pitch tracker that decides voicing. Its threshold (0.45) is looser than the F0 feature's
+    /// (0.15): a vowel next to a consonant, or one that WSOLA has stretched, is often less periodic
+    /// than YIN's default asks (at 0.3, WSOLA splices left whole vowels unvoiced at some stretches),
+    /// and the median-loudness rule already keeps noise peaks out.
     pub voicing: YinConfig,
     /// Nuclei per beat of the reported tempo.
     pub syllables_per_beat: f64,
@@ -57,7 +58,7 @@ impl Default for SpeechRateConfig {
             min_dip_db: 2.0,
             voicing_tolerance_s: 0.02,
             voicing: YinConfig {
-                threshold: 0.3,
+                threshold: 0.45,
                 ..YinConfig::default()
             },
             syllables_per_beat: 2.0,
