@@ -13,6 +13,7 @@ pub mod engine;
 pub mod generate;
 pub mod malloc;
 pub mod model;
+pub mod panics;
 pub mod pipeline;
 pub mod plan;
 pub mod prompt;

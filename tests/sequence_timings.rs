@@ -26,11 +26,12 @@ fn the_decode_rate_does_not_count_the_wait_before_the_prefill() {
     // What a busy engine does to an admitted sequence before it gets its turn.
     let wait = Duration::from_millis(600);
     std::thread::sleep(wait);
-    while p
+    while !p
         .step(&mut [], Some(&mut seq), 0)
-        .expect("a prefill chunk")
+        .expect("a step")
         .prefill_done
-        != Some(true)
+        .expect("a chunk ran")
+        .expect("a prefill chunk")
     {}
     let reason = loop {
         let step = p.step(&mut [&mut seq], None, 0).expect("a decode step");

@@ -281,7 +281,13 @@ fn batched_decode(p: &Pipeline, batch: usize, steps: usize) -> Result<(f64, usiz
     let mut seqs = Vec::with_capacity(batch);
     for _ in 0..batch {
         let mut s = p.start_sequence(&request).map_err(err)?;
-        while p.step(&mut [], Some(&mut s), 0).map_err(err)?.prefill_done != Some(true) {}
+        while let Some(false) = p
+            .step(&mut [], Some(&mut s), 0)
+            .map_err(err)?
+            .prefill_done
+            .transpose()
+            .map_err(err)?
+        {}
         seqs.push(s);
     }
     let mut refs: Vec<&mut echovla::pipeline::Sequence> = seqs.iter_mut().collect();

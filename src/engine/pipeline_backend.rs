@@ -157,7 +157,7 @@ impl Batcher for PipelineBackend {
             .collect();
         let prefilled = prefill.map(|id| match (prefill_present, outcome.prefill_done) {
             (false, _) => Err(missing(id)),
-            (true, done) => Ok(done.unwrap_or(true)),
+            (true, done) => done.unwrap_or(Ok(true)),
         });
         Ok(StepResult { tokens, prefilled })
     }

@@ -13,9 +13,10 @@ use std::time::Instant;
 use super::backend::{Backend, Batcher, SequenceId, StepResult, StepToken};
 use super::error::EngineError;
 use super::task::{Event, Job, Task};
-use super::worker::{cancelled, finish, panic_message, run_job, Output};
+use super::worker::{cancelled, finish, run_job, Output};
 use super::{EngineConfig, Shared};
 use crate::generate::FinishReason;
+use crate::panics::payload_message;
 use crate::pipeline::PipelineError;
 
 /// A job being served as a sequence.
@@ -168,7 +169,9 @@ fn step<B: Backend>(
     let StepResult { tokens, prefilled } = match result {
         Ok(outcome) => outcome,
         Err(e) => {
-            // The batched forward failed (or panicked): every sequence in it fails.
+            // The step failed as a whole (or panicked outside a forward): every sequence in it
+            // fails. A sequence whose own rows fail is its token's error instead (the pipeline
+            // reruns a failed batched forward per sequence).
             let message = e.to_string();
             let in_step = |r: &Running| ids.contains(&r.id) || Some(r.id) == prefill;
             let (failed, kept): (Vec<Running>, Vec<Running>) =
@@ -297,7 +300,7 @@ fn guarded<T: Send>(f: impl FnOnce() -> Result<T, PipelineError> + Send) -> Resu
     match crate::threads::on_pool(|| catch_unwind(AssertUnwindSafe(f))) {
         Ok(result) => result.map_err(EngineError::from),
         Err(payload) => {
-            let message = panic_message(&*payload);
+            let message = payload_message(&*payload);
             tracing::error!(panic = %message, "a request panicked in the model worker; contained");
             Err(EngineError::Panicked(message))
         }

@@ -2,7 +2,6 @@
 //! streams their tokens back. Model calls never run on tokio's threads, and a panic inside one job is
 //! caught here, reported to that job's caller, and the thread goes on with the next.
 
-use std::any::Any;
 use std::ops::ControlFlow;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;
@@ -16,6 +15,7 @@ use super::task::{Completion, Event, Job, Task};
 use super::EngineConfig;
 use super::{EngineState, Shared};
 use crate::generate::FinishReason;
+use crate::panics::payload_message;
 use crate::pipeline::session::StepReport;
 use crate::pipeline::{GenerateOutput, Preprocessor};
 
@@ -29,7 +29,7 @@ pub(crate) fn run<B: Backend>(
         Ok(Ok(backend)) => backend,
         Ok(Err(message)) => return shared.load_failed(message),
         Err(payload) => {
-            return shared.load_failed(format!("panicked: {}", panic_message(&*payload)))
+            return shared.load_failed(format!("panicked: {}", payload_message(&*payload)))
         }
     };
     if let Some(limits) = &config.request_limits {
@@ -113,7 +113,7 @@ pub(super) fn run_job<B: Backend>(shared: &Shared, backend: &mut B, job: Job) {
         },
         Ok(Err(e)) => Err(EngineError::from(e)),
         Err(payload) => {
-            let message = panic_message(&*payload);
+            let message = payload_message(&*payload);
             tracing::error!(panic = %message, "a request panicked in the model worker; contained");
             Err(EngineError::Panicked(message))
         }
@@ -188,16 +188,6 @@ pub(super) fn finish(
     };
     // The caller may be gone already; nothing to do then.
     let _ = job.events.send(event);
-}
-
-pub(super) fn panic_message(payload: &(dyn Any + Send)) -> String {
-    if let Some(s) = payload.downcast_ref::<&str>() {
-        s.to_string()
-    } else if let Some(s) = payload.downcast_ref::<String>() {
-        s.clone()
-    } else {
-        "a non-string panic payload".into()
-    }
 }
 
 impl Shared {

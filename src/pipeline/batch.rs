@@ -52,8 +52,9 @@ pub type TokenResult = Result<SequenceStep, PipelineError>;
 pub struct StepOutcome {
     /// One per sequence decoded, in order.
     pub tokens: Vec<TokenResult>,
-    /// For the sequence prefilled (if one was): whether its prompt is all cached now.
-    pub prefill_done: Option<bool>,
+    /// For the sequence prefilled (if one was): whether its prompt is all cached now, or its own
+    /// failure.
+    pub prefill_done: Option<Result<bool, PipelineError>>,
 }
 
 /// One token of one sequence.
@@ -141,8 +142,10 @@ impl Pipeline {
     /// so costs the running streams a step a little longer, not a pass of its own over the
     /// weights.
     /// Leaves each fed sequence's next logits, and the prefilled one's once its prompt is cached.
-    /// A sequence's own failure (its text cannot be decoded) is its result; a failed forward
-    /// fails the step.
+    /// A sequence's own failure (its text cannot be decoded, or its rows cannot be run) is its
+    /// result: when the batched forward fails or panics, the caches are put back and each
+    /// sequence's rows run alone, so only the ones that fail alone fail (with `model::gemm` a
+    /// row's result is the one it gets alone, so the others' tokens are the same either way).
     pub fn step(
         &self,
         seqs: &mut [&mut Sequence],
@@ -150,7 +153,7 @@ impl Pipeline {
         chunk_tokens: usize,
     ) -> Result<StepOutcome, PipelineError> {
         let t = Instant::now();
-        let (tokens, fed) = self.sample_next(seqs);
+        let (mut tokens, fed) = self.sample_next(seqs);
         let mut prefill = prefill.filter(|p| !p.is_prefilled());
         let chunk = prefill.as_ref().map(|p| {
             let room = if fed.is_empty() {
@@ -160,29 +163,96 @@ impl Pipeline {
             };
             (p.prefilled, (p.prefilled + room).min(p.prompt_ids.len()))
         });
-        let (Some(p), Some((start, end))) = (prefill.as_mut(), chunk) else {
-            if !fed.is_empty() {
-                let logits = self.forward_rows(seqs, &fed, None)?;
-                self.hand_out(seqs, &fed, &logits)?;
-            }
+        let chunk = prefill.as_deref_mut().zip(chunk);
+        let parts = fed.len() + usize::from(chunk.is_some());
+        if parts == 0 {
             return Ok(StepOutcome {
                 tokens,
                 prefill_done: None,
             });
-        };
-        let done = end == p.prompt_ids.len();
-        let logits = self.forward_rows(seqs, &fed, Some((&mut **p, start, end, done)))?;
-        self.hand_out(seqs, &fed, &logits)?;
-        p.prefilled = end;
-        if done {
-            p.logits = Some(logits.get(fed.len())?.to_vec1()?);
-            self.prefix_cache.insert(&p.cache, &p.cuts);
         }
-        // The whole step counts: the chunk's share of it is what it cost the others too.
-        p.timings.prefill_ms += t.elapsed().as_secs_f64() * 1e3;
+        let cached: Vec<usize> = fed.iter().map(|&(i, _)| seqs[i].cache.seq_len()).collect();
+        let (prefill_done, failed) = match chunk {
+            Some((p, (start, end))) => {
+                let p_cached = p.cache.seq_len();
+                match self.forward_step(seqs, &fed, Some((&mut *p, start, end))) {
+                    Ok(done) => (Some(Ok(done)), None),
+                    Err(e) if parts > 1 => {
+                        p.cache.truncate(p_cached);
+                        let alone = self.forward_step(seqs, &[], Some((&mut *p, start, end)));
+                        if alone.is_err() {
+                            p.cache.truncate(p_cached);
+                        }
+                        (Some(alone), Some(e))
+                    }
+                    Err(e) => {
+                        p.cache.truncate(p_cached);
+                        (Some(Err(e)), None)
+                    }
+                }
+            }
+            None => match self.forward_step(seqs, &fed, None) {
+                Ok(_) => (None, None),
+                Err(e) => (None, Some(e)),
+            },
+        };
+        match (failed, fed.as_slice()) {
+            (None, _) => {}
+            (Some(e), &[(i, _)]) if parts == 1 => {
+                seqs[i].cache.truncate(cached[0]);
+                tokens[i] = Err(e);
+            }
+            (Some(e), _) => {
+                tracing::warn!(error = %e, sequences = parts, "a batched decoder step failed; its sequences run alone");
+                for (&(i, token), &len) in fed.iter().zip(&cached) {
+                    seqs[i].cache.truncate(len);
+                    if let Err(alone) = self.forward_step(seqs, &[(i, token)], None) {
+                        seqs[i].cache.truncate(len);
+                        tokens[i] = Err(alone);
+                    }
+                }
+            }
+        }
+        if let Some(p) = prefill.filter(|_| prefill_done.is_some()) {
+            // The whole step counts: the chunk's share of it is what it cost the others too.
+            p.timings.prefill_ms += t.elapsed().as_secs_f64() * 1e3;
+        }
         Ok(StepOutcome {
             tokens,
-            prefill_done: Some(done),
+            prefill_done,
+        })
+    }
+
+    /// One forward over `fed`'s tokens and rows `start..end` of `chunk`'s prompt: the fed
+    /// sequences' next logits, the chunk's progress (and its logits and prefix-cache entry when it
+    /// ends the prompt); whether the chunk ended it. A panic is this forward's error.
+    fn forward_step(
+        &self,
+        seqs: &mut [&mut Sequence],
+        fed: &[(usize, u32)],
+        chunk: Option<(&mut Sequence, usize, usize)>,
+    ) -> Result<bool, PipelineError> {
+        let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            let Some((p, start, end)) = chunk else {
+                let logits = self.forward_rows(seqs, fed, None)?;
+                self.hand_out(seqs, fed, &logits)?;
+                return Ok(false);
+            };
+            let done = end == p.prompt_ids.len();
+            let logits = self.forward_rows(seqs, fed, Some((&mut *p, start, end, done)))?;
+            self.hand_out(seqs, fed, &logits)?;
+            if done {
+                p.logits = Some(logits.get(fed.len())?.to_vec1()?);
+                self.prefix_cache.insert(&p.cache, &p.cuts);
+            }
+            p.prefilled = end;
+            Ok(done)
+        }));
+        run.unwrap_or_else(|payload| {
+            Err(PipelineError::ServerFault(format!(
+                "the decoder step panicked: {}",
+                crate::panics::payload_message(&*payload)
+            )))
         })
     }
 
