@@ -169,6 +169,10 @@ def main():
         ap.error("--rerender and --views both replace a sample's picture: choose one")
     if not 0.0 <= args.drill_focus <= 1.0 or (args.drill_focus > 0 and args.drills == 0):
         ap.error("--drill-focus is a probability in [0, 1] and needs --drills N")
+    for split in ("train", "val"):
+        manifest = os.path.join(args.data, f"{split}.jsonl")
+        if not os.path.isfile(manifest):
+            ap.error(f"--data {args.data}: no {split}.jsonl there (make the data with synth.py --out DIR)")
 
     t_start = time.time()
     torch.set_num_threads(args.threads)
