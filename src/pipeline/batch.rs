@@ -249,9 +249,10 @@ impl Pipeline {
             Ok(done)
         }));
         run.unwrap_or_else(|payload| {
+            let message = crate::panics::payload_message(&*payload);
+            tracing::error!(panic = %message, "a decoder forward panicked; contained");
             Err(PipelineError::ServerFault(format!(
-                "the decoder step panicked: {}",
-                crate::panics::payload_message(&*payload)
+                "the decoder step panicked: {message}"
             )))
         })
     }
