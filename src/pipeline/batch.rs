@@ -163,7 +163,10 @@ impl Pipeline {
             };
             (p.prefilled, (p.prefilled + room).min(p.prompt_ids.len()))
         });
-        let chunk = prefill.as_deref_mut().zip(chunk);
+        let mut chunk = prefill
+            .as_deref_mut()
+            .zip(chunk)
+            .map(|(p, (start, end))| (p, start, end));
         let parts = fed.len() + usize::from(chunk.is_some());
         if parts == 0 {
             return Ok(StepOutcome {
@@ -171,48 +174,30 @@ impl Pipeline {
                 prefill_done: None,
             });
         }
-        let cached: Vec<usize> = fed.iter().map(|&(i, _)| seqs[i].cache.seq_len()).collect();
-        let (prefill_done, failed) = match chunk {
-            Some((p, (start, end))) => {
-                let p_cached = p.cache.seq_len();
-                match self.forward_step(seqs, &fed, Some((&mut *p, start, end))) {
-                    Ok(done) => (Some(Ok(done)), None),
-                    Err(e) if parts > 1 => {
-                        p.cache.truncate(p_cached);
-                        let alone = self.forward_step(seqs, &[], Some((&mut *p, start, end)));
-                        if alone.is_err() {
-                            p.cache.truncate(p_cached);
-                        }
-                        (Some(alone), Some(e))
-                    }
-                    Err(e) => {
-                        p.cache.truncate(p_cached);
-                        (Some(Err(e)), None)
-                    }
-                }
-            }
-            None => match self.forward_step(seqs, &fed, None) {
-                Ok(_) => (None, None),
-                Err(e) => (None, Some(e)),
-            },
-        };
-        match (failed, fed.as_slice()) {
-            (None, _) => {}
-            (Some(e), &[(i, _)]) if parts == 1 => {
-                seqs[i].cache.truncate(cached[0]);
+        let batched = self.forward_step(
+            seqs,
+            &fed,
+            chunk
+                .as_mut()
+                .map(|(p, start, end)| (&mut **p, *start, *end)),
+        );
+        let prefill_done = match (batched, fed.first()) {
+            (Ok(done), _) => chunk.is_some().then_some(Ok(done)),
+            (Err(e), Some(&(i, _))) if parts == 1 => {
                 tokens[i] = Err(e);
+                None
             }
-            (Some(e), _) => {
+            (Err(e), None) => Some(Err(e)),
+            (Err(e), _) => {
                 tracing::warn!(error = %e, sequences = parts, "a batched decoder step failed; its sequences run alone");
-                for (&(i, token), &len) in fed.iter().zip(&cached) {
-                    seqs[i].cache.truncate(len);
+                for &(i, token) in &fed {
                     if let Err(alone) = self.forward_step(seqs, &[(i, token)], None) {
-                        seqs[i].cache.truncate(len);
                         tokens[i] = Err(alone);
                     }
                 }
+                chunk.map(|chunk| self.forward_step(seqs, &[], Some(chunk)))
             }
-        }
+        };
         if let Some(p) = prefill.filter(|_| prefill_done.is_some()) {
             // The whole step counts: the chunk's share of it is what it cost the others too.
             p.timings.prefill_ms += t.elapsed().as_secs_f64() * 1e3;
@@ -225,36 +210,49 @@ impl Pipeline {
 
     /// One forward over `fed`'s tokens and rows `start..end` of `chunk`'s prompt: the fed
     /// sequences' next logits, the chunk's progress (and its logits and prefix-cache entry when it
-    /// ends the prompt); whether the chunk ended it. A panic is this forward's error.
+    /// ends the prompt); whether the chunk ended it. A panic is this forward's error, and a failed
+    /// forward leaves every cache it touched at its length before (the layers' appends are only
+    /// committed after the last one; the truncation also covers a failure after the commit).
     fn forward_step(
         &self,
         seqs: &mut [&mut Sequence],
         fed: &[(usize, u32)],
-        chunk: Option<(&mut Sequence, usize, usize)>,
+        mut chunk: Option<(&mut Sequence, usize, usize)>,
     ) -> Result<bool, PipelineError> {
+        let cached: Vec<usize> = fed.iter().map(|&(i, _)| seqs[i].cache.seq_len()).collect();
+        let chunk_cached = chunk.as_ref().map(|(p, _, _)| p.cache.seq_len());
         let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            let Some((p, start, end)) = chunk else {
+            let Some((p, start, end)) = chunk.as_mut() else {
                 let logits = self.forward_rows(seqs, fed, None)?;
                 self.hand_out(seqs, fed, &logits)?;
                 return Ok(false);
             };
-            let done = end == p.prompt_ids.len();
-            let logits = self.forward_rows(seqs, fed, Some((&mut *p, start, end, done)))?;
+            let done = *end == p.prompt_ids.len();
+            let logits = self.forward_rows(seqs, fed, Some((&mut **p, *start, *end, done)))?;
             self.hand_out(seqs, fed, &logits)?;
             if done {
                 p.logits = Some(logits.get(fed.len())?.to_vec1()?);
                 self.prefix_cache.insert(&p.cache, &p.cuts);
             }
-            p.prefilled = end;
+            p.prefilled = *end;
             Ok(done)
         }));
-        run.unwrap_or_else(|payload| {
+        let result = run.unwrap_or_else(|payload| {
             let message = crate::panics::payload_message(&*payload);
             tracing::error!(panic = %message, "a decoder forward panicked; contained");
             Err(PipelineError::ServerFault(format!(
                 "the decoder step panicked: {message}"
             )))
-        })
+        });
+        if result.is_err() {
+            for (&(i, _), &len) in fed.iter().zip(&cached) {
+                seqs[i].cache.truncate(len);
+            }
+            if let (Some((p, _, _)), Some(len)) = (chunk, chunk_cached) {
+                p.cache.truncate(len);
+            }
+        }
+        result
     }
 
     /// Each sequence's next token, sampled from its logits: its step, and (index, token) of those
