@@ -128,5 +128,5 @@ def loss(model, ids, attn, labels):
     each = torch.nn.functional.cross_entropy(logits[:, :-1].reshape(-1, logits.shape[-1]).float(),
                                              target.reshape(-1), ignore_index=IGNORE, reduction="none").view(B, -1)
     counted = (target != IGNORE).float()
-    per_drill = ((each * counted).sum(1) / counted.sum(1).clamp(min=1)).tolist()
-    return (each * counted).sum() / counted.sum(), per_drill
+    summed = (each * counted).sum(1)
+    return summed.sum() / counted.sum(), (summed / counted.sum(1).clamp(min=1)).tolist()
