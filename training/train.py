@@ -390,7 +390,8 @@ def main():
     with open(os.path.join(args.run, "val_outputs.jsonl"), "w") as f:
         for tok, text in samples:
             f.write(json.dumps({"token": tok, "text": text}) + "\n")
-    print(json.dumps(report["all"], indent=1))
+    if "all" in report:  # --val-n 0 decodes nothing
+        print(json.dumps(report["all"], indent=1))
     print(f"total {out['total_s']:.0f} s", flush=True)
 
 
