@@ -146,39 +146,42 @@ unsafe fn quantize_blocks_avx512(values: &[f32]) -> Vec<ActivationBlock> {
 
 #[inline(always)]
 fn quantize_blocks(values: &[f32]) -> Vec<ActivationBlock> {
-    values
-        .chunks_exact(SUPER)
-        .map(|x| {
-            let (mut amax, mut max) = (0f32, 0f32);
-            for &v in x {
-                if v.abs() > amax {
-                    amax = v.abs();
-                    max = v;
-                }
+    // Plain loops, not `map(..).collect()`: the iterator's `fold` is a function of its own that
+    // was not inlined into `quantize_blocks_avx512`, so it ran for the baseline target and called
+    // libm's `roundf` per value after all (5.4 µs for 1024 values; benches/RESULTS.md).
+    let mut blocks = Vec::with_capacity(values.len() / SUPER);
+    for x in values.chunks_exact(SUPER) {
+        let (mut amax, mut max) = (0f32, 0f32);
+        for &v in x {
+            if v.abs() > amax {
+                amax = v.abs();
+                max = v;
             }
-            let mut b = ActivationBlock {
-                d: 0.0,
-                qs: [0; SUPER],
-                sums: [0; SUBS],
-            };
-            if amax == 0.0 {
-                return b;
+        }
+        let mut b = ActivationBlock {
+            d: 0.0,
+            qs: [0; SUPER],
+            sums: [0; SUBS],
+        };
+        if amax == 0.0 {
+            blocks.push(b);
+            continue;
+        }
+        let iscale = -127.0 / max;
+        for (s, sub) in x.chunks_exact(SUB).enumerate() {
+            let at = PLACE[s] * SUB;
+            let mut sum = 0i16;
+            for (i, &v) in sub.iter().enumerate() {
+                let q = (iscale * v).round().clamp(-128.0, 127.0) as i8;
+                b.qs[at + i] = q;
+                sum += q as i16;
             }
-            let iscale = -127.0 / max;
-            for (s, sub) in x.chunks_exact(SUB).enumerate() {
-                let at = PLACE[s] * SUB;
-                let mut sum = 0i16;
-                for (i, &v) in sub.iter().enumerate() {
-                    let q = (iscale * v).round().clamp(-128.0, 127.0) as i8;
-                    b.qs[at + i] = q;
-                    sum += q as i16;
-                }
-                b.sums[s] = sum;
-            }
-            b.d = 1.0 / iscale;
-            b
-        })
-        .collect()
+            b.sums[s] = sum;
+        }
+        b.d = 1.0 / iscale;
+        blocks.push(b);
+    }
+    blocks
 }
 
 fn nibble(b: &WeightBlock, v: usize) -> u8 {
