@@ -144,7 +144,7 @@ fn softmax_row(row: &mut [f32]) {
 /// Cephes `expf`: n = round(x·log2 e) by the 1.5·2²³ trick, r = x − n·ln 2 in two parts, a degree-5
 /// polynomial, then scale by 2ⁿ through the exponent bits. Inputs are clamped to the finite range.
 #[inline(always)]
-fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     const SHIFTER: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.0);
     let t = x * std::f32::consts::LOG2_E + SHIFTER;

@@ -7,6 +7,7 @@ use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Embedding, VarBuilder};
 
 use super::attention::causal_attention;
+use super::decode_attention::decode_attention_rows;
 use super::kv_cache::KvCache;
 use super::linear::{linear, linear_no_bias, Linear};
 use super::quant::Quant;
@@ -231,17 +232,28 @@ impl Attention {
         let (b, rows, _) = x.dims3()?;
         let (q, k, v) = self.qkv(x, cos, sin)?;
         let n_rep = self.num_heads / self.num_kv_heads;
-        let mut outs = Vec::with_capacity(caches.len());
+        let (mut keys, mut values) = (
+            Vec::with_capacity(lens.len()),
+            Vec::with_capacity(lens.len()),
+        );
         let mut start = 0;
         for (cache, &len) in caches.iter_mut().zip(lens) {
             let (ki, vi) =
                 cache.append(layer, &k.narrow(2, start, len)?, &v.narrow(2, start, len)?)?;
-            outs.push(causal_attention(
-                &q.narrow(2, start, len)?,
-                &ki,
-                &vi,
-                n_rep,
-            )?);
+            keys.push(ki);
+            values.push(vi);
+            start += len;
+        }
+        // A step of decode rows only: one fused op over every sequence, already in o_proj's layout.
+        if lens.iter().all(|&len| len == 1) {
+            if let Some(out) = decode_attention_rows(&q, &keys, &values, n_rep) {
+                return self.o_proj.forward(&out?.to_dtype(x.dtype())?);
+            }
+        }
+        let mut outs = Vec::with_capacity(lens.len());
+        let mut start = 0;
+        for ((ki, vi), &len) in keys.iter().zip(&values).zip(lens) {
+            outs.push(causal_attention(&q.narrow(2, start, len)?, ki, vi, n_rep)?);
             start += len;
         }
         self.output(Tensor::cat(&outs, 2)?, b, rows, x.dtype())
