@@ -13,10 +13,10 @@
 //! ([`decode_attention_rows`]), each computed as it would be alone, so a token's result does not
 //! depend on the batch.
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{CpuStorage, DType, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
-/// Keys × heads from which the heads are split over threads (below, a layer's attention is a few
+/// Keys × heads from which the kv groups are split over threads (below, a layer's attention is a few
 /// microseconds and a parallel loop costs more than it saves; 16 heads over 128 keys is ~10 µs).
 const PARALLEL_SCORES: usize = 1 << 11;
 
@@ -30,23 +30,12 @@ pub fn decode_attention(
     v: &Tensor,
     n_rep: usize,
 ) -> Option<Result<Tensor>> {
-    let applies = q.device().is_cpu()
-        && [q, k, v].iter().all(|t| t.dtype() == DType::F32)
-        && matches!(q.dims4(), Ok((1, _, 1, _)))
-        && matches!(k.dims4(), Ok((1, ..)))
-        && k.dims() == v.dims()
-        && n_rep > 0;
-    if !applies {
+    let (_, heads, 1, d) = q.dims4().ok()? else {
         return None;
-    }
-    let d = q.dim(3).ok()?;
-    let scale = 1.0 / (d as f64).sqrt();
-    Some(q.apply_op3_no_bwd(k, v, &DecodeAttention { n_rep, scale }))
-}
-
-struct DecodeAttention {
-    n_rep: usize,
-    scale: f64,
+    };
+    // One sequence of `decode_attention_rows`: `[1, 1, heads·d]` is `[1, heads, 1, d]` in memory.
+    let out = decode_attention_rows(q, std::slice::from_ref(k), std::slice::from_ref(v), n_rep)?;
+    Some(out.and_then(|out| out.reshape((1, heads, 1, d))))
 }
 
 /// A `[b, heads, rows, d]` operand (rows of `d` contiguous): its data, the start of sequence 0's
@@ -103,53 +92,6 @@ impl<'a> Operand<'a> {
             + head * self.head_stride
             + row * self.row_stride;
         &self.data[at..at + d]
-    }
-}
-
-impl CustomOp3 for DecodeAttention {
-    fn name(&self) -> &'static str {
-        "decode-attention"
-    }
-
-    fn cpu_fwd(
-        &self,
-        q_storage: &CpuStorage,
-        q_layout: &Layout,
-        k_storage: &CpuStorage,
-        k_layout: &Layout,
-        v_storage: &CpuStorage,
-        v_layout: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (_, heads, _, d) = q_layout.shape().dims4()?;
-        let (_, kv_heads, total, _) = k_layout.shape().dims4()?;
-        if heads != kv_heads * self.n_rep || v_layout.shape() != k_layout.shape() {
-            candle_core::bail!(
-                "decode attention: {heads} query heads, {kv_heads} kv heads × {} and values {:?}",
-                self.n_rep,
-                v_layout.shape()
-            )
-        }
-        let sequence = Sequence {
-            q: Operand::new(q_storage, q_layout, self.name(), "q")?,
-            q_row: 0,
-            k: Operand::new(k_storage, k_layout, self.name(), "k")?,
-            v: Operand::new(v_storage, v_layout, self.name(), "v")?,
-            total,
-        };
-        sequence.check(kv_heads, d)?;
-        let mut out = vec![0f32; heads * d];
-        let group =
-            |g: usize, out: &mut [f32]| sequence.attend_group(g, self.n_rep, d, self.scale, out);
-        if total * heads >= PARALLEL_SCORES && kv_heads > 1 {
-            out.par_chunks_mut(self.n_rep * d)
-                .enumerate()
-                .for_each(|(g, o)| group(g, o));
-        } else {
-            out.chunks_mut(self.n_rep * d)
-                .enumerate()
-                .for_each(|(g, o)| group(g, o));
-        }
-        Ok((CpuStorage::F32(out), Shape::from((1, heads, 1, d))))
     }
 }
 
@@ -217,13 +159,12 @@ pub fn decode_attention_rows(
         && n == keys.len()
         && n == values.len()
         && n_rep > 0
-        && heads.is_multiple_of(n_rep)
         && keys.iter().zip(values).all(|(k, v)| {
             k.device().is_cpu()
                 && k.dtype() == DType::F32
                 && v.dtype() == DType::F32
                 && k.dims() == v.dims()
-                && matches!(k.dims4(), Ok((1, kv, _, kd)) if kv * n_rep == heads && kd == d)
+                && matches!(k.dims4(), Ok((1, _, _, kd)) if kd == d)
         });
     if !applies {
         return None;
@@ -241,6 +182,10 @@ fn attend_rows(
 ) -> Result<Tensor> {
     const OP: &str = "decode-attention";
     let kv_heads = heads / n_rep;
+    if !heads.is_multiple_of(n_rep) || keys.iter().any(|k| k.dim(1).ok() != Some(kv_heads)) {
+        let shapes: Vec<_> = keys.iter().map(|k| k.dims().to_vec()).collect();
+        candle_core::bail!("{OP}: {heads} query heads, kv heads × {n_rep} of keys {shapes:?}")
+    }
     let scale = 1.0 / (d as f64).sqrt();
     let (q_storage, q_layout) = q.storage_and_layout();
     let q_cpu = cpu_storage(&q_storage)?;
@@ -272,9 +217,7 @@ fn attend_rows(
             .enumerate()
             .for_each(|(t, o)| task(t, o));
     }
-    let n = sequences.len();
-    drop(sequences);
-    Tensor::from_vec(out, (1, n, heads * d), q.device())
+    Tensor::from_vec(out, (1, keys.len(), heads * d), q.device())
 }
 
 /// The CPU storage of a tensor (the callers checked the device).
